@@ -1,0 +1,1 @@
+"""Sub-commands of ``bone-cosim`` (see :mod:`orchestrator.cli`)."""
