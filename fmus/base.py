@@ -1,0 +1,585 @@
+"""A pythonfmu slave base with vectorized get/set, real state and checked calls.
+
+pythonfmu 0.7.0 facts this module is built around (read from its sources):
+
+- The C wrapper calls ``get_real(vrs)`` / ``set_real(vrs, values)`` with Python lists
+  and reads the result with ``PyList_GetItem``: ``get_real`` must return a ``list``.
+  The stock implementation loops over per-variable getters; here all Real values live
+  in one float64 buffer and a call is one fancy-indexing operation.
+- ``do_step`` returning false becomes ``fmi2Discard``; returning true ``fmi2OK``.
+- Any Python exception that escapes a slave method becomes ``fmi2Fatal`` *and* the
+  wrapper releases the Python instance while keeping its pointer (later calls on that
+  instance, including ``fmi2FreeInstance``, touch freed memory). So no method of
+  :class:`VectorSlave` lets an exception escape: failures are logged with status
+  ``error`` and a safe value is returned. The status shim compiled into the FMU
+  (``fmus/fmi2_status_shim.c``) turns "an error was logged during this call" into the
+  return status ``fmi2Error``; without the shim the same call returns ``fmi2OK`` with
+  the error in the log.
+- The default ``_get_fmu_state`` stores only registered getter values; here the state
+  is the whole value buffer, the mode, the time and whatever the subclass declares in
+  :meth:`VectorSlave.extra_state` (copied, never aliased). Serialized states are ``.npz``
+  bytes (no pickle), so a state from a master cannot execute code.
+- ``modelDescription.xml`` is written here (:meth:`VectorSlave.to_xml`) with units,
+  descriptions, ``ModelStructure/Outputs`` and ``InitialUnknowns`` and the capability
+  flags, instead of pythonfmu's generator, which has no units and no InitialUnknowns.
+
+Variables
+---------
+Arrays ``name[1..n]`` (FMI structured naming) get contiguous value references, in
+registration order; scalars one each. Integer variables have their own value
+references after all Real ones (unique across types).
+"""
+
+from __future__ import annotations
+
+import datetime
+import functools
+import io
+import traceback
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+from xml.etree.ElementTree import Element, SubElement
+
+import numpy as np
+from pythonfmu import Fmi2Slave
+from pythonfmu.enums import Fmi2Status
+
+__all__ = ["FmuError", "RealSpec", "IntegerSpec", "VectorSlave", "guarded"]
+
+STATE_FORMAT = "bone-cosim-fmu-state-1"
+
+# Interface modes (FMI 2.0 co-simulation state machine, reduced).
+INSTANTIATED = "instantiated"
+INITIALIZATION = "initialization"
+STEP = "step"
+TERMINATED = "terminated"
+
+
+class FmuError(ValueError):
+    """A call the FMU refuses (bad value, wrong mode, wrong time); becomes fmi2Error."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class RealSpec:
+    """One Real variable or one array of them, as registered.
+
+    Attributes
+    ----------
+    name
+        scalar name, or array base name (elements are ``name[1]`` ... ``name[size]``).
+    size
+        None for a scalar, else the number of elements.
+    causality
+        ``input``, ``output``, ``parameter`` or ``local``.
+    unit, description
+        written to ``modelDescription.xml``.
+    start
+        start value(s) (inputs and parameters); outputs start at ``start`` too
+        (NaN if not given) until the slave computes them.
+    positive, nonnegative, finite
+        checks applied by ``set_real`` before anything is stored.
+    """
+
+    name: str
+    size: int | None
+    causality: str
+    unit: str
+    description: str
+    start: float | np.ndarray = float("nan")
+    positive: bool = False
+    nonnegative: bool = False
+    finite: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
+class IntegerSpec:
+    """One Integer parameter (e.g. an enumeration-like choice)."""
+
+    name: str
+    description: str
+    start: int
+    minimum: int | None = None
+    maximum: int | None = None
+
+
+def guarded(default: Callable[..., Any] | None = None):
+    """Decorate a slave entry point so that no exception reaches pythonfmu's wrapper.
+
+    An :class:`FmuError` is logged as it is; any other exception with its type and a
+    short traceback. ``default(self, *args)`` gives the value returned after a failure.
+    """
+
+    def deco(fn):
+        @functools.wraps(fn)
+        def wrapper(self, *args, **kwargs):
+            try:
+                return fn(self, *args, **kwargs)
+            except FmuError as exc:
+                self.log_error(f"{fn.__name__}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - must not escape to the C wrapper
+                tb = "".join(traceback.format_exception(exc, limit=-3))
+                self.log_error(f"{fn.__name__}: {type(exc).__name__}: {exc}\n{tb}")
+            return None if default is None else default(self, *args, **kwargs)
+
+        return wrapper
+
+    return deco
+
+
+class VectorSlave(Fmi2Slave):
+    """Base for the project's slaves: one value buffer, checked calls, full state.
+
+    Subclasses call :meth:`add_real` / :meth:`add_integer` in ``__init__`` then
+    :meth:`finalize_variables`, and implement :meth:`on_exit_initialization`,
+    :meth:`on_step` and optionally :meth:`extra_state` / :meth:`restore_extra_state`.
+    """
+
+    #: Whether the slave may be asked for several instances in one process.
+    model_options: Mapping[str, bool] = {
+        "needsExecutionTool": True,
+        "canHandleVariableCommunicationStepSize": True,
+        "canInterpolateInputs": False,
+        "canBeInstantiatedOnlyOncePerProcess": False,
+        "canGetAndSetFMUstate": True,
+        "canSerializeFMUstate": True,
+    }
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        self._real_specs: list[RealSpec] = []
+        self._int_specs: list[IntegerSpec] = []
+        self._finalized = False
+        self.mode = INSTANTIATED
+        self.time = 0.0
+        self.start_time = 0.0
+        self.resources_dir = Path(self.resources) if self.resources else None
+        #: The builder writes one guid per build to ``resources/model/guid.txt``.
+        guid_file = self.resources_dir / "model" / "guid.txt" if self.resources_dir else None
+        if guid_file is not None and guid_file.is_file():
+            self.guid = uuid.UUID(guid_file.read_text().strip())
+
+    # ------------------------------------------------------------------ registration
+    def add_real(self, name: str, *, size: int | None = None, **spec: Any) -> None:
+        """Register a Real scalar (``size=None``) or the array ``name[1..size]``."""
+        if self._finalized:
+            raise RuntimeError("add_real after finalize_variables")
+        self._real_specs.append(RealSpec(name=name, size=size, **spec))
+
+    def add_integer(self, name: str, **spec: Any) -> None:
+        """Register an Integer parameter."""
+        if self._finalized:
+            raise RuntimeError("add_integer after finalize_variables")
+        self._int_specs.append(IntegerSpec(name=name, **spec))
+
+    def finalize_variables(self) -> None:
+        """Allocate the value buffer and the per-value-reference tables."""
+        sizes = [1 if s.size is None else s.size for s in self._real_specs]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.intp)
+        n = int(offsets[-1])
+        self.n_real = n
+        self._values = np.empty(n)
+        self._slices: dict[str, slice] = {}
+        self._spec_by_name: dict[str, RealSpec] = {}
+        self._vr_block = np.empty(n, dtype=np.intp)
+        self._settable_init = np.zeros(n, dtype=bool)  # before/at initialization
+        self._settable_step = np.zeros(n, dtype=bool)  # in step mode
+        self._check_pos = np.zeros(n, dtype=bool)
+        self._check_nonneg = np.zeros(n, dtype=bool)
+        self._check_finite = np.zeros(n, dtype=bool)
+        for b, (spec, lo, hi) in enumerate(
+            zip(self._real_specs, offsets[:-1], offsets[1:], strict=True)
+        ):
+            if spec.name in self._slices:
+                raise RuntimeError(f"variable {spec.name!r} registered twice")
+            sl = slice(int(lo), int(hi))
+            self._slices[spec.name] = sl
+            self._spec_by_name[spec.name] = spec
+            self._values[sl] = spec.start
+            self._vr_block[sl] = b
+            self._settable_init[sl] = spec.causality in ("input", "parameter")
+            self._settable_step[sl] = spec.causality == "input"
+            self._check_pos[sl] = spec.positive
+            self._check_nonneg[sl] = spec.nonnegative
+            self._check_finite[sl] = spec.finite
+        self._block_offsets = offsets
+        self._int_values = np.array([s.start for s in self._int_specs], dtype=np.int64)
+        self._int_index = {s.name: i for i, s in enumerate(self._int_specs)}
+        self._finalized = True
+
+    # ------------------------------------------------------------------ access
+    def array(self, name: str) -> np.ndarray:
+        """The live view of an array (or one-element view of a scalar) in the buffer."""
+        return self._values[self._slices[name]]
+
+    def real(self, name: str) -> float:
+        """The value of a Real scalar."""
+        return float(self._values[self._slices[name].start])
+
+    def set_array(self, name: str, value) -> None:
+        """Copy ``value`` into the buffer slot of ``name`` (array or scalar)."""
+        self._values[self._slices[name]] = value
+
+    def integer(self, name: str) -> int:
+        """The value of an Integer parameter."""
+        return int(self._int_values[self._int_index[name]])
+
+    def value_reference(self, name: str) -> int:
+        """Value reference of a scalar or of ``array[i]`` (1-based, FMI naming)."""
+        if name.endswith("]") and "[" in name:
+            base, idx = name[:-1].split("[")
+            sl = self._slices[base]
+            i = int(idx)
+            if not 1 <= i <= sl.stop - sl.start:
+                raise KeyError(name)
+            return sl.start + i - 1
+        if name in self._int_index:
+            return self.n_real + self._int_index[name]
+        return self._slices[name].start
+
+    def variable_name(self, vr: int) -> str:
+        """The FMI name of a Real or Integer value reference."""
+        if 0 <= vr < self.n_real:
+            spec = self._real_specs[self._vr_block[vr]]
+            if spec.size is None:
+                return spec.name
+            return f"{spec.name}[{vr - self._slices[spec.name].start + 1}]"
+        j = vr - self.n_real
+        if 0 <= j < len(self._int_specs):
+            return self._int_specs[j].name
+        return f"<unknown value reference {vr}>"
+
+    # ------------------------------------------------------------------ logging
+    def log_error(self, msg: str) -> None:
+        """Log with status error (the status shim then returns fmi2Error)."""
+        self.log(msg.replace("%", "%%"), Fmi2Status.error)
+
+    def log_discard(self, msg: str) -> None:
+        """Log with status discard."""
+        self.log(msg.replace("%", "%%"), Fmi2Status.discard)
+
+    def log_info(self, msg: str) -> None:
+        """Log with status ok (category logAll)."""
+        self.log(msg.replace("%", "%%"), Fmi2Status.ok, category="logAll")
+
+    # ------------------------------------------------------------------ FMI: get/set
+    def _nan_list(self, vrs, *_):
+        return [float("nan")] * len(vrs)
+
+    def _zero_list(self, vrs, *_):
+        return [0] * len(vrs)
+
+    def _checked_vrs(self, vrs, n: int, kind: str) -> np.ndarray:
+        idx = np.asarray(vrs, dtype=np.intp)
+        if idx.size and (idx.min() < 0 or idx.max() >= n):
+            bad = idx[(idx < 0) | (idx >= n)][0]
+            raise FmuError(f"value reference {int(bad)} is not a {kind} variable")
+        return idx
+
+    @guarded(default=_nan_list)
+    def get_real(self, vrs) -> list[float]:
+        """Values for ``vrs`` (list of value references), vectorized."""
+        idx = self._checked_vrs(vrs, self.n_real, "Real")
+        return self._values[idx].tolist()
+
+    @guarded()
+    def set_real(self, vrs, values) -> None:
+        """Check then store ``values`` at ``vrs``; nothing is stored if one is bad."""
+        if self.mode == TERMINATED:
+            raise FmuError("set_real after terminate")
+        idx = self._checked_vrs(vrs, self.n_real, "Real")
+        vals = np.asarray(values, dtype=float)
+        settable = self._settable_step if self.mode == STEP else self._settable_init
+        ok = settable[idx]
+        if not ok.all():
+            vr = int(idx[~ok][0])
+            spec = self._real_specs[self._vr_block[vr]]
+            raise FmuError(
+                f"{self.variable_name(vr)} ({spec.causality}) cannot be set in {self.mode} mode"
+            )
+        bad = (self._check_finite[idx] & ~np.isfinite(vals)) | (
+            self._check_pos[idx] & ~(vals > 0)
+        )
+        bad |= self._check_nonneg[idx] & ~(vals >= 0)
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            vr = int(idx[k])
+            spec = self._real_specs[self._vr_block[vr]]
+            need = "positive" if spec.positive else "non-negative" if spec.nonnegative else ""
+            raise FmuError(
+                f"{self.variable_name(vr)} = {float(vals[k])!r} [{spec.unit}] is invalid: it must be "
+                f"finite{' and ' + need if need else ''} ({int(bad.sum())} bad value(s) in this "
+                "call, none stored)"
+            )
+        self._values[idx] = vals
+        self.on_inputs_changed()
+
+    @guarded(default=_zero_list)
+    def get_integer(self, vrs) -> list[int]:
+        """Integer values (value references after the Real ones)."""
+        idx = self._checked_vrs(np.asarray(vrs, dtype=np.intp) - self.n_real, len(
+            self._int_specs), "Integer")
+        return self._int_values[idx].tolist()
+
+    @guarded()
+    def set_integer(self, vrs, values) -> None:
+        """Set Integer parameters (before the end of initialization only)."""
+        idx = self._checked_vrs(np.asarray(vrs, dtype=np.intp) - self.n_real, len(
+            self._int_specs), "Integer")
+        if self.mode not in (INSTANTIATED, INITIALIZATION):
+            raise FmuError(f"parameters cannot be set in {self.mode} mode")
+        vals = np.asarray(values, dtype=np.int64)
+        for i, v in zip(idx.tolist(), vals.tolist(), strict=True):
+            spec = self._int_specs[i]
+            if (spec.minimum is not None and v < spec.minimum) or (
+                spec.maximum is not None and v > spec.maximum
+            ):
+                raise FmuError(
+                    f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]"
+                )
+        self._int_values[idx] = vals
+
+    def _empty_list(self, vrs, *_):
+        return [False if isinstance(vrs, list) else ""] * len(vrs)
+
+    @guarded(default=lambda self, vrs, *a: [False] * len(vrs))
+    def get_boolean(self, vrs) -> list[bool]:  # noqa: D102
+        raise FmuError("this FMU has no Boolean variables")
+
+    @guarded(default=lambda self, vrs, *a: [""] * len(vrs))
+    def get_string(self, vrs) -> list[str]:  # noqa: D102
+        raise FmuError("this FMU has no String variables")
+
+    @guarded()
+    def set_boolean(self, vrs, values) -> None:  # noqa: D102
+        raise FmuError("this FMU has no Boolean variables")
+
+    @guarded()
+    def set_string(self, vrs, values) -> None:  # noqa: D102
+        raise FmuError("this FMU has no String variables")
+
+    # ------------------------------------------------------------------ FMI: modes
+    @guarded()
+    def setup_experiment(self, start_time: float, stop_time=None, tolerance=None) -> None:
+        """Record the start time (instantiated mode only)."""
+        if self.mode != INSTANTIATED:
+            raise FmuError(f"setup_experiment in {self.mode} mode")
+        self.start_time = float(start_time)
+        self.time = float(start_time)
+
+    @guarded()
+    def enter_initialization_mode(self) -> None:
+        """Enter initialization mode."""
+        if self.mode != INSTANTIATED:
+            raise FmuError(f"enter_initialization_mode in {self.mode} mode")
+        self.mode = INITIALIZATION
+
+    @guarded()
+    def exit_initialization_mode(self) -> None:
+        """Build the numerics from the parameters and compute every output."""
+        if self.mode != INITIALIZATION:
+            raise FmuError(f"exit_initialization_mode in {self.mode} mode")
+        self.on_exit_initialization()
+        self.mode = STEP
+
+    @guarded(default=lambda self, *a: False)
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        """Advance from ``current_time`` by ``step_size``; False means discard."""
+        if self.mode != STEP:
+            raise FmuError(f"do_step in {self.mode} mode (call exit_initialization_mode first)")
+        if not (np.isfinite(step_size) and step_size > 0):
+            raise FmuError(f"step size {step_size!r} must be positive and finite")
+        tol = 1e-9 * max(1.0, abs(self.time), abs(step_size))
+        if abs(current_time - self.time) > tol:
+            raise FmuError(
+                f"current communication point {current_time!r} differs from the FMU time "
+                f"{self.time!r} (restore a state to go back)"
+            )
+        ok, message = self.on_step(float(self.time), float(step_size))
+        if not ok:
+            self.log_discard(f"do_step at t={current_time!r}, h={step_size!r}: {message}")
+            return False
+        self.time = float(self.time + step_size)
+        return True
+
+    @guarded()
+    def terminate(self) -> None:
+        """Terminate (no further steps)."""
+        self.mode = TERMINATED
+
+    # ------------------------------------------------------------------ hooks
+    def on_inputs_changed(self) -> None:
+        """Called after a successful ``set_real`` (default: nothing)."""
+
+    def on_exit_initialization(self) -> None:
+        """Build the numerics and compute every output; raise FmuError to refuse."""
+        raise NotImplementedError
+
+    def on_step(self, t: float, h: float) -> tuple[bool, str]:
+        """Advance; return (ok, message). Must leave the state unchanged if not ok."""
+        raise NotImplementedError
+
+    def extra_state(self) -> dict[str, Any]:
+        """Subclass state beyond the value buffer: flat dict of arrays/scalars (copied)."""
+        return {}
+
+    def restore_extra_state(self, state: Mapping[str, Any]) -> None:
+        """Restore what :meth:`extra_state` returned (copy the arrays)."""
+
+    # ------------------------------------------------------------------ FMI: state
+    @guarded()
+    def _get_fmu_state(self) -> dict[str, Any]:
+        state: dict[str, Any] = {
+            "__format__": STATE_FORMAT,
+            "__guid__": str(self.guid),
+            "__values__": self._values.copy(),
+            "__ints__": self._int_values.copy(),
+            "__time__": float(self.time),
+            "__start_time__": float(self.start_time),
+            "__mode__": self.mode,
+        }
+        for key, value in self.extra_state().items():
+            if key.startswith("__"):
+                raise RuntimeError(f"extra state key {key!r} is reserved")
+            state[key] = np.array(value, copy=True)
+        return state
+
+    @guarded()
+    def _set_fmu_state(self, state: dict[str, Any]) -> None:
+        if not isinstance(state, dict) or state.get("__format__") != STATE_FORMAT:
+            raise FmuError("not an FMU state of this FMU (format mismatch)")
+        if str(state["__guid__"]) != str(self.guid):
+            raise FmuError(
+                f"FMU state belongs to a different FMU (guid {state['__guid__']} != {self.guid})"
+            )
+        values = np.asarray(state["__values__"], dtype=float)
+        if values.shape != self._values.shape:
+            raise FmuError(f"FMU state has {values.size} values, this FMU {self._values.size}")
+        extra = {k: np.array(v, copy=True) for k, v in state.items() if not k.startswith("__")}
+        mode = str(state["__mode__"])
+        self.restore_extra_state(extra)
+        self._values[:] = values
+        self._int_values[:] = np.asarray(state["__ints__"], dtype=np.int64)
+        self.time = float(state["__time__"])
+        self.start_time = float(state["__start_time__"])
+        self.mode = mode
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in state.items()})
+        return buf.getvalue()
+
+    @staticmethod
+    def _fmu_state_from_bytes(data: bytes) -> dict[str, Any]:
+        try:
+            with np.load(io.BytesIO(data), allow_pickle=False) as z:
+                state = {k: z[k] for k in z.files}
+        except Exception:  # noqa: BLE001 - must not escape to the C wrapper
+            return {"__format__": "invalid"}
+        for k in ("__format__", "__guid__", "__mode__"):
+            if k in state:
+                state[k] = str(state[k])
+        return state
+
+    # ------------------------------------------------------------------ XML
+    def to_xml(self, model_options: Mapping[str, str] | None = None) -> Element:
+        """The complete ``modelDescription.xml`` (units, structure, capabilities)."""
+        t = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+        attrib = {
+            "fmiVersion": "2.0",
+            "modelName": self.modelName,
+            "guid": f"{{{self.guid!s}}}",
+            "generationTool": "bone-cosim (pythonfmu 0.7.0)",
+            "generationDateAndTime": t,
+            "variableNamingConvention": "structured",
+            "numberOfEventIndicators": "0",
+        }
+        for attr in ("description", "author", "license", "version", "copyright"):
+            value = getattr(self, attr, None)
+            if value is not None:
+                attrib[attr] = str(value)
+        root = Element("fmiModelDescription", attrib)
+        cs = {k: str(v).lower() for k, v in self.model_options.items()}
+        cs["modelIdentifier"] = self.modelName
+        cs["canNotUseMemoryManagementFunctions"] = "true"
+        SubElement(root, "CoSimulation", cs)
+        units = sorted({s.unit for s in self._real_specs if s.unit})
+        if units:
+            ud = SubElement(root, "UnitDefinitions")
+            for u in units:
+                SubElement(ud, "Unit", {"name": u})
+        cats = SubElement(root, "LogCategories")
+        for name, desc in self.log_categories.items():
+            SubElement(cats, "Category", {"name": name, "description": desc})
+        de = getattr(self, "default_experiment", None)
+        if de is not None:
+            SubElement(
+                root,
+                "DefaultExperiment",
+                {
+                    k: repr(float(v))
+                    for k, v in (
+                        ("startTime", de.start_time),
+                        ("stopTime", de.stop_time),
+                        ("stepSize", de.step_size),
+                    )
+                    if v is not None
+                },
+            )
+        mv = SubElement(root, "ModelVariables")
+        outputs: list[int] = []
+        index = 0
+        for spec in self._real_specs:
+            sl = self._slices[spec.name]
+            names = (
+                [spec.name]
+                if spec.size is None
+                else [f"{spec.name}[{i}]" for i in range(1, spec.size + 1)]
+            )
+            for k, name in enumerate(names):
+                index += 1
+                vr = sl.start + k
+                a = {"name": name, "valueReference": str(vr), "description": spec.description}
+                real = {"unit": spec.unit} if spec.unit else {}
+                if spec.causality == "input":
+                    a.update(causality="input", variability="continuous")
+                    real["start"] = repr(float(self._values[vr]))
+                elif spec.causality == "parameter":
+                    a.update(causality="parameter", variability="fixed", initial="exact")
+                    real["start"] = repr(float(self._values[vr]))
+                elif spec.causality == "output":
+                    a.update(causality="output", variability="continuous", initial="calculated")
+                    outputs.append(index)
+                else:
+                    a.update(causality="local", variability="continuous", initial="calculated")
+                sv = SubElement(mv, "ScalarVariable", a)
+                SubElement(sv, "Real", real)
+        for j, spec in enumerate(self._int_specs):
+            index += 1
+            a = {
+                "name": spec.name,
+                "valueReference": str(self.n_real + j),
+                "description": spec.description,
+                "causality": "parameter",
+                "variability": "fixed",
+                "initial": "exact",
+            }
+            sv = SubElement(mv, "ScalarVariable", a)
+            ia = {"start": str(int(self._int_values[j]))}
+            if spec.minimum is not None:
+                ia["min"] = str(spec.minimum)
+            if spec.maximum is not None:
+                ia["max"] = str(spec.maximum)
+            SubElement(sv, "Integer", ia)
+        ms = SubElement(root, "ModelStructure")
+        if outputs:
+            out = SubElement(ms, "Outputs")
+            for i in outputs:
+                SubElement(out, "Unknown", {"index": str(i)})
+            iu = SubElement(ms, "InitialUnknowns")
+            for i in outputs:
+                SubElement(iu, "Unknown", {"index": str(i)})
+        return root

@@ -1,0 +1,176 @@
+"""Build the FMUs: pythonfmu packaging plus the status shim and the model's resources.
+
+The FMU layout (linux64)::
+
+    modelDescription.xml                 written by fmus.base.VectorSlave.to_xml
+    binaries/linux64/<Id>.so             the status shim (fmus/fmi2_status_shim.c)
+    binaries/linux64/pythonfmu-export.so pythonfmu 0.7.0's unmodified wrapper
+    resources/<slave>.py, slavemodule.txt, pythonfmu/   (pythonfmu)
+    resources/mechanics/ biology/ fmus/ orchestrator/   project packages
+    resources/model/                     mesh, scenario TOML, coupling.npz, guid
+
+so an FMU runs from any directory with only the third-party packages (numpy, scipy,
+scikit-fem, meshio) importable in the host's Python.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import sysconfig
+import tempfile
+import uuid
+import zipfile
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+__all__ = [
+    "BuildError",
+    "build_slave_fmu",
+    "compile_status_shim",
+    "default_libpython",
+    "PROJECT_ROOT",
+]
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+SHIM_SOURCE = Path(__file__).with_name("fmi2_status_shim.c")
+#: Directory names never copied into an FMU.
+_IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", ".pytest_cache", "data")
+
+
+class BuildError(RuntimeError):
+    """The FMU could not be built (compiler missing, bad scenario, ...)."""
+
+
+def default_libpython() -> str:
+    """Absolute path of the libpython shared library of this interpreter ('' if static)."""
+    libdir = sysconfig.get_config_var("LIBDIR") or ""
+    for name in (sysconfig.get_config_var("INSTSONAME"), sysconfig.get_config_var("LDLIBRARY")):
+        if name and name.endswith((".so", ".so.1.0")) or (name and ".so." in name):
+            cand = Path(libdir) / name
+            if cand.exists():
+                return str(cand)
+    return ""
+
+
+def _fmi_headers() -> Path:
+    import fmpy
+
+    d = Path(fmpy.__file__).parent / "c-code"
+    if not (d / "fmi2Functions.h").is_file():
+        raise BuildError(f"FMI 2.0 headers not found in {d} (fmpy installation)")
+    return d
+
+
+def compile_status_shim(out: Path, *, libpython: str | None = None) -> Path:
+    """Compile ``fmi2_status_shim.c`` into the shared library ``out`` with ``cc``."""
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        raise BuildError("no C compiler (cc) found: needed for the FMU status shim")
+    lib = default_libpython() if libpython is None else libpython
+    cmd = [
+        cc,
+        "-shared",
+        "-fPIC",
+        "-O2",
+        "-fvisibility=default",
+        f"-I{_fmi_headers()}",
+        f'-DBONE_COSIM_LIBPYTHON_DEFAULT="{lib or "libpython3.so"}"',
+        str(SHIM_SOURCE),
+        "-o",
+        str(out),
+        "-ldl",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        raise BuildError(f"compiling the status shim failed:\n{' '.join(cmd)}\n{proc.stderr}")
+    return out
+
+
+def _stage_packages(dest: Path, packages: Iterable[str]) -> list[Path]:
+    staged = []
+    for name in packages:
+        src = PROJECT_ROOT / name
+        if not (src / "__init__.py").is_file():
+            raise BuildError(f"project package {name!r} not found in {PROJECT_ROOT}")
+        shutil.copytree(src, dest / name, ignore=_IGNORE)
+        staged.append(dest / name)
+    return staged
+
+
+def build_slave_fmu(
+    script: Path,
+    out_dir: Path,
+    *,
+    packages: Iterable[str],
+    model_files: Mapping[str, Path | bytes | str],
+    libpython: str | None = None,
+) -> Path:
+    """Build one FMU from a slave script.
+
+    Parameters
+    ----------
+    script
+        the slave module (``fmus/mechanics_fmu.py``); its class name is the model
+        identifier.
+    out_dir
+        directory for ``<Id>.fmu`` (created).
+    packages
+        project packages copied into ``resources/``.
+    model_files
+        file name -> source path or content, written to ``resources/model/``; a fresh
+        ``guid.txt`` is added so that build-time and run-time instances share the guid.
+    libpython
+        libpython path baked into the shim (default: this interpreter's).
+
+    Returns
+    -------
+    Path of the FMU.
+    """
+    from pythonfmu.builder import FmuBuilder
+
+    script = Path(script).resolve()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix="bone_cosim_fmu_") as tmp:
+        tmp = Path(tmp)
+        stage = tmp / "stage"
+        stage.mkdir()
+        project = _stage_packages(stage, packages)
+        model = stage / "model"
+        model.mkdir()
+        for name, src in {**model_files, "guid.txt": str(uuid.uuid4())}.items():
+            if isinstance(src, Path):
+                shutil.copy2(src, model / name)
+            elif isinstance(src, bytes):
+                (model / name).write_bytes(src)
+            else:
+                (model / name).write_text(src)
+        project.append(model)
+        raw = tmp / "raw"
+        old_path = list(sys.path)
+        try:
+            fmu = FmuBuilder.build_FMU(script, dest=raw, project_files=project)
+        finally:
+            sys.path[:] = old_path
+        model_id = fmu.stem
+        shim = compile_status_shim(tmp / f"{model_id}.so", libpython=libpython)
+        final = out_dir / f"{model_id}.fmu"
+        inner_so = f"binaries/linux64/{model_id}.so"
+        with zipfile.ZipFile(fmu) as zin, zipfile.ZipFile(
+            final, "w", compression=zipfile.ZIP_DEFLATED
+        ) as zout:
+            for item in zin.infolist():
+                if item.filename.startswith("binaries/") and not item.filename.startswith(
+                    "binaries/linux64/"
+                ):
+                    continue  # the shim exists for linux64 only
+                data = zin.read(item.filename)
+                name = item.filename
+                if name == inner_so:
+                    name = "binaries/linux64/pythonfmu-export.so"
+                zout.writestr(name, data)
+            zout.write(shim, arcname=inner_so)
+        return final

@@ -1,0 +1,326 @@
+/*
+ * bone-cosim FMI 2.0 status shim.
+ *
+ * Why: pythonfmu 0.7.0's C++ wrapper can only return fmi2OK, fmi2Discard (do_step
+ * returned False) or fmi2Fatal (any Python exception; the wrapper then releases the
+ * Python instance but keeps using its pointer). An FMU that must answer a bad input
+ * with fmi2Error and stay usable therefore needs the status decided outside Python.
+ *
+ * What: this library is the FMU's binaries/<platform>/<modelIdentifier>.so. It loads
+ * the unmodified pythonfmu wrapper (pythonfmu-export.so next to it) and forwards every
+ * FMI call. The Python slave never raises; it logs a message with status error or
+ * discard. The shim passes its own logger to the wrapper (debug logging always on),
+ * remembers the worst status logged during a call, and returns
+ * max(wrapper status, worst logged status) capped at fmi2Error. After an fmi2Fatal the
+ * instance is marked dead and never touched again (no use-after-free in the wrapper).
+ * It also loads libpython with RTLD_GLOBAL when the host has no Python of its own
+ * (BONE_COSIM_LIBPYTHON, else the path baked in at build time).
+ */
+#define _GNU_SOURCE
+#include <dlfcn.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "fmi2Functions.h"
+
+#ifndef BONE_COSIM_LIBPYTHON_DEFAULT
+#define BONE_COSIM_LIBPYTHON_DEFAULT "libpython3.so"
+#endif
+
+typedef struct {
+    fmi2Component inner;
+    fmi2CallbackFunctions host;
+    fmi2CallbackFunctions mine;
+    fmi2Status worst;
+    int host_logging;
+    int dead;
+    char name[256];
+} Shim;
+
+static void* g_lib = NULL;
+static char g_error[1024] = "";
+
+#define X(fn) static fn##TYPE* p_##fn = NULL;
+#define FMI2_ALL(X) \
+    X(fmi2SetDebugLogging) X(fmi2Instantiate) X(fmi2FreeInstance) X(fmi2SetupExperiment) \
+    X(fmi2EnterInitializationMode) X(fmi2ExitInitializationMode) X(fmi2Terminate) \
+    X(fmi2Reset) X(fmi2GetReal) X(fmi2GetInteger) X(fmi2GetBoolean) X(fmi2GetString) \
+    X(fmi2SetReal) X(fmi2SetInteger) X(fmi2SetBoolean) X(fmi2SetString) \
+    X(fmi2GetFMUstate) X(fmi2SetFMUstate) X(fmi2FreeFMUstate) \
+    X(fmi2SerializedFMUstateSize) X(fmi2SerializeFMUstate) X(fmi2DeSerializeFMUstate) \
+    X(fmi2DoStep) X(fmi2GetRealStatus)
+FMI2_ALL(X)
+#undef X
+
+static int load_inner(void)
+{
+    if (g_lib) return 1;
+    if (dlsym(RTLD_DEFAULT, "Py_IsInitialized") == NULL) {
+        const char* py = getenv("BONE_COSIM_LIBPYTHON");
+        if (!py || !*py) py = BONE_COSIM_LIBPYTHON_DEFAULT;
+        if (!dlopen(py, RTLD_NOW | RTLD_GLOBAL)) {
+            snprintf(g_error, sizeof g_error,
+                "cannot load libpython '%s' (set BONE_COSIM_LIBPYTHON, see `bone-cosim fmu-env`): %s",
+                py, dlerror());
+            return 0;
+        }
+    }
+    Dl_info info;
+    if (!dladdr((void*)&load_inner, &info) || !info.dli_fname) {
+        snprintf(g_error, sizeof g_error, "cannot locate the FMU binary");
+        return 0;
+    }
+    char path[4096];
+    snprintf(path, sizeof path, "%s", info.dli_fname);
+    char* slash = strrchr(path, '/');
+    if (slash) *(slash + 1) = '\0'; else path[0] = '\0';
+    strncat(path, "pythonfmu-export.so", sizeof path - strlen(path) - 1);
+    void* lib = dlopen(path, RTLD_NOW | RTLD_LOCAL);
+    if (!lib) {
+        snprintf(g_error, sizeof g_error, "cannot load '%s': %s", path, dlerror());
+        return 0;
+    }
+#define X(fn) p_##fn = (fn##TYPE*)dlsym(lib, #fn); \
+    if (!p_##fn) { snprintf(g_error, sizeof g_error, "missing %s in %s", #fn, path); return 0; }
+    FMI2_ALL(X)
+#undef X
+    g_lib = lib;
+    return 1;
+}
+
+static void shim_logger(fmi2ComponentEnvironment env, fmi2String instanceName,
+    fmi2Status status, fmi2String category, fmi2String message, ...)
+{
+    Shim* s = (Shim*)env;
+    char buf[8192];
+    va_list ap;
+    va_start(ap, message);
+    vsnprintf(buf, sizeof buf, message ? message : "", ap);
+    va_end(ap);
+    if (status > s->worst) s->worst = status;
+    if (s->host.logger && (s->host_logging || status >= fmi2Warning)) {
+        s->host.logger(s->host.componentEnvironment, instanceName ? instanceName : s->name,
+            status, category ? category : "logAll", "%s", buf);
+    }
+}
+
+static void host_log(Shim* s, fmi2Status st, const char* msg)
+{
+    if (s && s->host.logger)
+        s->host.logger(s->host.componentEnvironment, s->name, st, "logStatusError", "%s", msg);
+}
+
+static fmi2Status merge(Shim* s, fmi2Status st)
+{
+    if (st == fmi2Fatal || st == fmi2Pending) {
+        s->dead = 1;
+        return st;
+    }
+    fmi2Status w = s->worst > fmi2Error ? fmi2Error : s->worst;
+    return w > st ? w : st;
+}
+
+#define SHIM(c) Shim* s = (Shim*)(c); \
+    if (!s) return fmi2Error; \
+    if (s->dead) { host_log(s, fmi2Error, "instance is unusable after a fatal error"); return fmi2Error; } \
+    s->worst = fmi2OK;
+
+const char* fmi2GetTypesPlatform(void) { return fmi2TypesPlatform; }
+const char* fmi2GetVersion(void) { return fmi2Version; }
+
+fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,
+    fmi2String fmuResourceLocation, const fmi2CallbackFunctions* functions,
+    fmi2Boolean visible, fmi2Boolean loggingOn)
+{
+    Shim* s = (Shim*)calloc(1, sizeof(Shim));
+    if (!s) return NULL;
+    if (functions) s->host = *functions;
+    s->host_logging = loggingOn ? 1 : 0;
+    snprintf(s->name, sizeof s->name, "%s", instanceName ? instanceName : "");
+    if (fmuType != fmi2CoSimulation) {
+        host_log(s, fmi2Error, "this FMU supports co-simulation only");
+        free(s);
+        return NULL;
+    }
+    if (!fmuResourceLocation) {
+        host_log(s, fmi2Error, "fmuResourceLocation is NULL");
+        free(s);
+        return NULL;
+    }
+    if (!load_inner()) {
+        host_log(s, fmi2Error, g_error);
+        free(s);
+        return NULL;
+    }
+    s->mine = s->host;
+    s->mine.logger = shim_logger;
+    s->mine.componentEnvironment = s;
+    s->inner = p_fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation,
+        &s->mine, visible, fmi2True);
+    if (!s->inner) {
+        free(s);
+        return NULL;
+    }
+    return s;
+}
+
+void fmi2FreeInstance(fmi2Component c)
+{
+    Shim* s = (Shim*)c;
+    if (!s) return;
+    if (!s->dead && s->inner) p_fmi2FreeInstance(s->inner);
+    free(s);
+}
+
+fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t n,
+    const fmi2String categories[])
+{
+    SHIM(c)
+    (void)n; (void)categories;
+    s->host_logging = loggingOn ? 1 : 0;
+    return fmi2OK;
+}
+
+fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDef, fmi2Real tol,
+    fmi2Real start, fmi2Boolean stopDef, fmi2Real stop)
+{
+    SHIM(c) return merge(s, p_fmi2SetupExperiment(s->inner, tolDef, tol, start, stopDef, stop));
+}
+
+fmi2Status fmi2EnterInitializationMode(fmi2Component c)
+{
+    SHIM(c) return merge(s, p_fmi2EnterInitializationMode(s->inner));
+}
+
+fmi2Status fmi2ExitInitializationMode(fmi2Component c)
+{
+    SHIM(c) return merge(s, p_fmi2ExitInitializationMode(s->inner));
+}
+
+fmi2Status fmi2Terminate(fmi2Component c) { SHIM(c) return merge(s, p_fmi2Terminate(s->inner)); }
+fmi2Status fmi2Reset(fmi2Component c) { SHIM(c) return merge(s, p_fmi2Reset(s->inner)); }
+
+#define GETSET(fn, T) \
+    fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, T value[]) \
+    { SHIM(c) if (nvr == 0) return fmi2OK; \
+      if (!vr || !value) { host_log(s, fmi2Error, #fn ": NULL array"); return fmi2Error; } \
+      return merge(s, p_##fn(s->inner, vr, nvr, value)); }
+GETSET(fmi2GetReal, fmi2Real)
+GETSET(fmi2GetInteger, fmi2Integer)
+GETSET(fmi2GetBoolean, fmi2Boolean)
+GETSET(fmi2GetString, fmi2String)
+GETSET(fmi2SetReal, const fmi2Real)
+GETSET(fmi2SetInteger, const fmi2Integer)
+GETSET(fmi2SetBoolean, const fmi2Boolean)
+GETSET(fmi2SetString, const fmi2String)
+
+fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* st)
+{
+    SHIM(c)
+    if (!st) return fmi2Error;
+    fmi2FMUstate fresh = NULL;
+    if (*st) p_fmi2FreeFMUstate(s->inner, st); /* FMI: overwrite the given state */
+    fmi2Status r = merge(s, p_fmi2GetFMUstate(s->inner, &fresh));
+    *st = fresh;
+    return r;
+}
+
+fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate st)
+{
+    SHIM(c)
+    if (!st) { host_log(s, fmi2Error, "fmi2SetFMUstate: NULL state"); return fmi2Error; }
+    return merge(s, p_fmi2SetFMUstate(s->inner, st));
+}
+
+fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate* st)
+{
+    SHIM(c)
+    if (!st || !*st) return fmi2OK;
+    fmi2Status r = merge(s, p_fmi2FreeFMUstate(s->inner, st));
+    *st = NULL;
+    return r;
+}
+
+fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate st, size_t* size)
+{
+    SHIM(c) return merge(s, p_fmi2SerializedFMUstateSize(s->inner, st, size));
+}
+
+fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate st, fmi2Byte b[], size_t n)
+{
+    SHIM(c) return merge(s, p_fmi2SerializeFMUstate(s->inner, st, b, n));
+}
+
+fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n,
+    fmi2FMUstate* st)
+{
+    SHIM(c)
+    if (!b || !st) return fmi2Error;
+    return merge(s, p_fmi2DeSerializeFMUstate(s->inner, b, n, st));
+}
+
+fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[],
+    size_t nu, const fmi2ValueReference z[], size_t nz, const fmi2Real dv[], fmi2Real dz[])
+{
+    SHIM(c) (void)u; (void)nu; (void)z; (void)nz; (void)dv; (void)dz;
+    host_log(s, fmi2Error, "fmi2GetDirectionalDerivative is not supported");
+    return fmi2Error;
+}
+
+fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[],
+    size_t nvr, const fmi2Integer order[], const fmi2Real value[])
+{
+    SHIM(c) (void)vr; (void)nvr; (void)order; (void)value;
+    host_log(s, fmi2Error, "fmi2SetRealInputDerivatives is not supported");
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[],
+    size_t nvr, const fmi2Integer order[], fmi2Real value[])
+{
+    SHIM(c) (void)vr; (void)nvr; (void)order; (void)value;
+    host_log(s, fmi2Error, "fmi2GetRealOutputDerivatives is not supported");
+    return fmi2Error;
+}
+
+fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSetPrior)
+{
+    SHIM(c) return merge(s, p_fmi2DoStep(s->inner, t, h, noSetPrior));
+}
+
+fmi2Status fmi2CancelStep(fmi2Component c)
+{
+    SHIM(c) host_log(s, fmi2Error, "fmi2CancelStep: doStep is synchronous");
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind k, fmi2Status* v)
+{
+    SHIM(c) (void)k; (void)v;
+    return fmi2Discard;
+}
+
+fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind k, fmi2Real* v)
+{
+    SHIM(c) return merge(s, p_fmi2GetRealStatus(s->inner, k, v));
+}
+
+fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind k, fmi2Integer* v)
+{
+    SHIM(c) (void)k; (void)v;
+    return fmi2Discard;
+}
+
+fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, fmi2Boolean* v)
+{
+    SHIM(c) (void)k; (void)v;
+    return fmi2Discard;
+}
+
+fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind k, fmi2String* v)
+{
+    SHIM(c) (void)k; (void)v;
+    return fmi2Discard;
+}
