@@ -211,11 +211,11 @@ class VectorSlave(Fmi2Slave):
 
     # ------------------------------------------------------------------ access
     def array(self, name: str) -> np.ndarray:
-        """The live view of an array (or one-element view of a scalar) in the buffer."""
+        """Return the live view of an array (one-element view for a scalar) in the buffer."""
         return self._values[self._slices[name]]
 
     def real(self, name: str) -> float:
-        """The value of a Real scalar."""
+        """Return the value of a Real scalar."""
         return float(self._values[self._slices[name].start])
 
     def set_array(self, name: str, value) -> None:
@@ -223,7 +223,7 @@ class VectorSlave(Fmi2Slave):
         self._values[self._slices[name]] = value
 
     def integer(self, name: str) -> int:
-        """The value of an Integer parameter."""
+        """Return the value of an Integer parameter."""
         return int(self._int_values[self._int_index[name]])
 
     def value_reference(self, name: str) -> int:
@@ -240,7 +240,7 @@ class VectorSlave(Fmi2Slave):
         return self._slices[name].start
 
     def variable_name(self, vr: int) -> str:
-        """The FMI name of a Real or Integer value reference."""
+        """Return the FMI name of a Real or Integer value reference."""
         if 0 <= vr < self.n_real:
             spec = self._real_specs[self._vr_block[vr]]
             if spec.size is None:
@@ -299,9 +299,7 @@ class VectorSlave(Fmi2Slave):
             raise FmuError(
                 f"{self.variable_name(vr)} ({spec.causality}) cannot be set in {self.mode} mode"
             )
-        bad = (self._check_finite[idx] & ~np.isfinite(vals)) | (
-            self._check_pos[idx] & ~(vals > 0)
-        )
+        bad = (self._check_finite[idx] & ~np.isfinite(vals)) | (self._check_pos[idx] & ~(vals > 0))
         bad |= self._check_nonneg[idx] & ~(vals >= 0)
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
@@ -309,9 +307,9 @@ class VectorSlave(Fmi2Slave):
             spec = self._real_specs[self._vr_block[vr]]
             need = "positive" if spec.positive else "non-negative" if spec.nonnegative else ""
             raise FmuError(
-                f"{self.variable_name(vr)} = {float(vals[k])!r} [{spec.unit}] is invalid: it must be "
-                f"finite{' and ' + need if need else ''} ({int(bad.sum())} bad value(s) in this "
-                "call, none stored)"
+                f"{self.variable_name(vr)} = {float(vals[k])!r} [{spec.unit}] is invalid: it "
+                f"must be finite{' and ' + need if need else ''} "
+                f"({int(bad.sum())} bad value(s) in this call, none stored)"
             )
         self._values[idx] = vals
         self.on_inputs_changed()
@@ -319,15 +317,17 @@ class VectorSlave(Fmi2Slave):
     @guarded(default=_zero_list)
     def get_integer(self, vrs) -> list[int]:
         """Integer values (value references after the Real ones)."""
-        idx = self._checked_vrs(np.asarray(vrs, dtype=np.intp) - self.n_real, len(
-            self._int_specs), "Integer")
+        idx = self._checked_vrs(
+            np.asarray(vrs, dtype=np.intp) - self.n_real, len(self._int_specs), "Integer"
+        )
         return self._int_values[idx].tolist()
 
     @guarded()
     def set_integer(self, vrs, values) -> None:
         """Set Integer parameters (before the end of initialization only)."""
-        idx = self._checked_vrs(np.asarray(vrs, dtype=np.intp) - self.n_real, len(
-            self._int_specs), "Integer")
+        idx = self._checked_vrs(
+            np.asarray(vrs, dtype=np.intp) - self.n_real, len(self._int_specs), "Integer"
+        )
         if self.mode not in (INSTANTIATED, INITIALIZATION):
             raise FmuError(f"parameters cannot be set in {self.mode} mode")
         vals = np.asarray(values, dtype=np.int64)
@@ -336,9 +336,7 @@ class VectorSlave(Fmi2Slave):
             if (spec.minimum is not None and v < spec.minimum) or (
                 spec.maximum is not None and v > spec.maximum
             ):
-                raise FmuError(
-                    f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]"
-                )
+                raise FmuError(f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]")
         self._int_values[idx] = vals
 
     def _empty_list(self, vrs, *_):
@@ -411,7 +409,7 @@ class VectorSlave(Fmi2Slave):
 
     # ------------------------------------------------------------------ hooks
     def on_inputs_changed(self) -> None:
-        """Called after a successful ``set_real`` (default: nothing)."""
+        """React to a successful ``set_real`` (default: nothing)."""
 
     def on_exit_initialization(self) -> None:
         """Build the numerics and compute every output; raise FmuError to refuse."""
@@ -426,7 +424,11 @@ class VectorSlave(Fmi2Slave):
         return {}
 
     def restore_extra_state(self, state: Mapping[str, Any]) -> None:
-        """Restore what :meth:`extra_state` returned (copy the arrays)."""
+        """Restore what :meth:`extra_state` returned and rebuild derived objects.
+
+        Called after the value buffer, time and mode are restored; ``state`` holds
+        fresh copies.
+        """
 
     # ------------------------------------------------------------------ FMI: state
     @guarded()
@@ -458,13 +460,12 @@ class VectorSlave(Fmi2Slave):
         if values.shape != self._values.shape:
             raise FmuError(f"FMU state has {values.size} values, this FMU {self._values.size}")
         extra = {k: np.array(v, copy=True) for k, v in state.items() if not k.startswith("__")}
-        mode = str(state["__mode__"])
-        self.restore_extra_state(extra)
         self._values[:] = values
         self._int_values[:] = np.asarray(state["__ints__"], dtype=np.int64)
         self.time = float(state["__time__"])
         self.start_time = float(state["__start_time__"])
-        self.mode = mode
+        self.mode = str(state["__mode__"])
+        self.restore_extra_state(extra)
 
     @staticmethod
     def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
@@ -486,7 +487,7 @@ class VectorSlave(Fmi2Slave):
 
     # ------------------------------------------------------------------ XML
     def to_xml(self, model_options: Mapping[str, str] | None = None) -> Element:
-        """The complete ``modelDescription.xml`` (units, structure, capabilities)."""
+        """Build the complete ``modelDescription.xml`` (units, structure, capabilities)."""
         t = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
         attrib = {
             "fmiVersion": "2.0",

@@ -159,9 +159,10 @@ def build_slave_fmu(
         shim = compile_status_shim(tmp / f"{model_id}.so", libpython=libpython)
         final = out_dir / f"{model_id}.fmu"
         inner_so = f"binaries/linux64/{model_id}.so"
-        with zipfile.ZipFile(fmu) as zin, zipfile.ZipFile(
-            final, "w", compression=zipfile.ZIP_DEFLATED
-        ) as zout:
+        with (
+            zipfile.ZipFile(fmu) as zin,
+            zipfile.ZipFile(final, "w", compression=zipfile.ZIP_DEFLATED) as zout,
+        ):
             for item in zin.infolist():
                 if item.filename.startswith("binaries/") and not item.filename.startswith(
                     "binaries/linux64/"

@@ -1,0 +1,167 @@
+"""Biology.fmu: nodal bone mass balance (``biology.step``) as an FMI 2.0 co-simulation slave.
+
+Variables (N coupling nodes, order of ``resources/model/coupling.npz``):
+
+- inputs ``psi[1..N]`` (MPa), nodal psi_neo from the mechanics, finite and >= 0;
+- outputs ``rho[1..N]`` (kg/m3), ``<zone>.rho`` (kg/m3, zone average density) and
+  ``<zone>.stimulus`` (MPa, zone average of (rho/rho*)^(n-m) psi_neo) per zone;
+- parameters: every numeric field of :class:`biology.BiologyParams` (``c``, ``n``, ``m``,
+  ``rho_ref``, ``psi_ref``, ``rho_min``, ``rho_max``, ``tol``; Integers ``substeps``,
+  ``max_iter``), ``integrator`` (Integer: 0 backward_euler, 1 trapezoidal) and
+  ``rho_initial`` (kg/m3, density at the start time, default ``rho_ref``).
+
+``doStep(t, H)`` advances ``rho`` over ``H`` with ``psi`` held (``biology.step``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from fmus import config_bridge
+from fmus.base import FmuError, VectorSlave
+
+
+def _load_model(resources: Path) -> tuple[dict, np.lib.npyio.NpzFile]:
+    model = resources / "model"
+    trees = config_bridge.loads((model / "fmu_config.json").read_text())
+    return trees, np.load(model / "coupling.npz", allow_pickle=False)
+
+
+class Biology(VectorSlave):
+    """Bone density growth and reabsorption at the coupling nodes."""
+
+    description = "Nodal bone mass balance d rho/dt = c [(rho/rho*)^(n-m) psi_neo - psi*]"
+    author = "bone-cosim"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        import biology
+
+        self._biology = biology
+        trees, coupling = _load_model(self.resources_dir)
+        self._tree = trees["biology"]
+        self.n_nodes = int(coupling["nodes"].size)
+        self.zone_names = [str(z) for z in coupling["zone_names"]]
+        self.zone_weights = {z: np.array(coupling[f"w_{z}"]) for z in self.zone_names}
+        leaves = config_bridge.numeric_leaves(self._tree)
+        self._integrators = list(biology.INTEGRATORS)
+        n = self.n_nodes
+        self.add_real(
+            "psi",
+            size=n,
+            causality="input",
+            unit="MPa",
+            description="nodal strain energy density psi_neo of the base material",
+            start=0.0,
+            nonnegative=True,
+        )
+        self.add_real(
+            "rho",
+            size=n,
+            causality="output",
+            unit="kg/m3",
+            description="nodal apparent bone density",
+        )
+        for z in self.zone_names:
+            self.add_real(
+                f"{z}.rho", causality="output", unit="kg/m3", description=f"{z} mean density"
+            )
+            self.add_real(
+                f"{z}.stimulus",
+                causality="output",
+                unit="MPa",
+                description=f"{z} mean stimulus (rho/rho*)^(n-m) psi_neo",
+            )
+        self._real_params = [k for k, v in leaves.items() if isinstance(v, float)]
+        self._int_params = [k for k, v in leaves.items() if isinstance(v, int)]
+        for k in self._real_params:
+            self.add_real(
+                k,
+                causality="parameter",
+                unit=_UNITS.get(k, ""),
+                description=f"BiologyParams.{k}",
+                start=leaves[k],
+            )
+        self.add_real(
+            "rho_initial",
+            causality="parameter",
+            unit="kg/m3",
+            description="density at the start time (all nodes)",
+            start=float(leaves["rho_ref"]),
+            positive=True,
+        )
+        for k in self._int_params:
+            self.add_integer(k, description=f"BiologyParams.{k}", start=leaves[k], minimum=1)
+        self.add_integer(
+            "integrator",
+            description="0 = backward_euler, 1 = trapezoidal",
+            start=self._integrators.index(self._tree["integrator"]),
+            minimum=0,
+            maximum=len(self._integrators) - 1,
+        )
+        self.finalize_variables()
+        self.params = None
+
+    # ------------------------------------------------------------------ numerics
+    def _build_params(self):
+        values = {k: self.real(k) for k in self._real_params}
+        values.update({k: self.integer(k) for k in self._int_params})
+        values["integrator"] = self._integrators[self.integer("integrator")]
+        tree = config_bridge.replace_leaves(self._tree, values)
+        try:
+            return config_bridge.from_tree(tree)
+        except self._biology.BiologyError as exc:
+            raise FmuError(f"invalid parameter: {exc}") from None
+
+    def _update_outputs(self) -> None:
+        rho, psi = self.array("rho"), self.array("psi")
+        dens = self._biology.zone_averages(rho, self.zone_weights)
+        stim = self._biology.zone_averages(
+            self._biology.stimulus(rho, psi, self.params), self.zone_weights
+        )
+        for z in self.zone_names:
+            self.set_array(f"{z}.rho", dens[z])
+            self.set_array(f"{z}.stimulus", stim[z])
+
+    def on_exit_initialization(self) -> None:
+        """Validate the parameters, set rho = rho_initial and compute the zone outputs."""
+        self.params = self._build_params()
+        self.set_array("rho", self.real("rho_initial"))
+        self._update_outputs()
+
+    def on_inputs_changed(self) -> None:
+        """Keep the stimulus outputs consistent with the held psi."""
+        if self.params is not None:
+            self._update_outputs()
+
+    def on_step(self, t: float, h: float) -> tuple[bool, str]:
+        """Advance rho over h with psi held; discard (state unchanged) if not converged."""
+        try:
+            res = self._biology.step(
+                self.array("rho").copy(), self.array("psi").copy(), h, self.params
+            )
+        except self._biology.BiologyError as exc:
+            raise FmuError(str(exc)) from None
+        if not res.converged:
+            return False, f"biology update did not converge ({res.iterations} iterations)"
+        self.set_array("rho", res.rho)
+        self._update_outputs()
+        return True, ""
+
+    def restore_extra_state(self, state) -> None:
+        """Parameters live in the value buffer: rebuild the params object from it."""
+        self.params = self._build_params() if self.mode in ("step", "terminated") else None
+
+
+_UNITS = {
+    "c": "kg/m3/(MPa.s)",
+    "rho_ref": "kg/m3",
+    "rho_min": "kg/m3",
+    "rho_max": "kg/m3",
+    "psi_ref": "MPa",
+    "n": "1",
+    "m": "1",
+    "tol": "1",
+}
