@@ -1,0 +1,214 @@
+"""Configuration of the mechanics solver: materials, hypothesis, thickness, Newton.
+
+All classes are frozen keyword-only dataclasses; values are validated on creation
+and a bad value raises :class:`mechanics.errors.ConfigError` or
+:class:`mechanics.errors.MaterialError` naming the parameter.
+Units: mm, N, MPa; densities in kg/m^3 (only the ratio rho / rho_ref enters).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+from .errors import ConfigError, MaterialError
+
+
+def _check_positive(owner: str, name: str, value: float, *, allow_zero: bool = False) -> None:
+    ok = math.isfinite(value) and (value >= 0.0 if allow_zero else value > 0.0)
+    if not ok:
+        bound = ">= 0" if allow_zero else "> 0"
+        raise MaterialError(f"{owner}.{name} must be finite and {bound}, got {value!r}")
+
+
+@dataclass(frozen=True, kw_only=True)
+class NeoHookeanBone:
+    """Density-weighted compressible neo-Hookean bone (MODEL.md).
+
+    ``P = (rho/rho_ref)^n [mu F + (lam ln J - mu) F^-T]``.
+
+    Parameters
+    ----------
+    lam, mu
+        Lamé parameters (MPa) of bone at the reference density.
+    n
+        Density exponent of the stiffness (dimensionless, >= 0).
+    rho_ref
+        Reference density rho* (kg/m^3).
+    """
+
+    lam: float
+    mu: float
+    n: float = 2.0
+    rho_ref: float = 800.0
+
+    def __post_init__(self) -> None:
+        _check_positive("NeoHookeanBone", "lam", self.lam, allow_zero=True)
+        _check_positive("NeoHookeanBone", "mu", self.mu)
+        _check_positive("NeoHookeanBone", "n", self.n, allow_zero=True)
+        _check_positive("NeoHookeanBone", "rho_ref", self.rho_ref)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SaintVenantKirchhoff:
+    """Saint Venant-Kirchhoff implant material, ``S = lam tr(E) I + 2 mu E``.
+
+    Parameters
+    ----------
+    E
+        Young's modulus (MPa).
+    nu
+        Poisson's ratio, 0 <= nu < 0.5.
+    """
+
+    E: float
+    nu: float
+
+    def __post_init__(self) -> None:
+        _check_positive("SaintVenantKirchhoff", "E", self.E)
+        if not (math.isfinite(self.nu) and 0.0 <= self.nu < 0.5):
+            raise MaterialError(f"SaintVenantKirchhoff.nu must be in [0, 0.5), got {self.nu!r}")
+
+    @property
+    def lam(self) -> float:
+        """First Lamé parameter (MPa)."""
+        return self.E * self.nu / ((1.0 + self.nu) * (1.0 - 2.0 * self.nu))
+
+    @property
+    def mu(self) -> float:
+        """Shear modulus (MPa)."""
+        return self.E / (2.0 * (1.0 + self.nu))
+
+
+Material = NeoHookeanBone | SaintVenantKirchhoff
+
+#: Cortical bone, Kuhl & Balle 2005 (MODEL.md).
+CORTICAL = NeoHookeanBone(lam=9230.0, mu=6153.0)
+#: Spongy bone (MODEL.md).
+SPONGY = NeoHookeanBone(lam=1153.0, mu=769.0)
+#: Ti6Al4V stem (MODEL.md).
+TI6AL4V = SaintVenantKirchhoff(E=110000.0, nu=0.3)
+#: 316L steel head (MODEL.md).
+STEEL_316L = SaintVenantKirchhoff(E=230000.0, nu=0.3)
+
+
+def default_materials() -> dict[str, Material]:
+    """Materials of MODEL.md keyed by the region names of :mod:`mechanics.mesh`."""
+    return {
+        "cortical": CORTICAL,
+        "spongy": SPONGY,
+        "bone": CORTICAL,
+        "stem": TI6AL4V,
+        "head": STEEL_316L,
+    }
+
+
+@dataclass(frozen=True, kw_only=True)
+class NewtonConfig:
+    """Newton-Raphson settings.
+
+    Converged when ``||r_free|| <= atol + rtol * ||f_ext||`` and the last increment
+    satisfies ``||du|| <= inc_atol + inc_rtol * ||u||`` (2-norms over free dofs).
+
+    Parameters
+    ----------
+    rtol
+        Residual tolerance relative to the external force norm (reactions excluded).
+    atol
+        Absolute residual tolerance (N).
+    inc_rtol, inc_atol
+        Relative (to ||u||) and absolute (mm) increment tolerances.
+    max_iter
+        Maximum Newton iterations per load step.
+    max_substeps
+        Maximum number of step halvings when a load step fails (non-finite
+        residual, J <= 0, singular tangent or no convergence); 0 disables substepping.
+    """
+
+    rtol: float = 1e-8
+    atol: float = 1e-10
+    inc_rtol: float = 1e-6
+    inc_atol: float = 1e-12
+    max_iter: int = 25
+    max_substeps: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("rtol", "atol", "inc_rtol", "inc_atol"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ConfigError(f"NewtonConfig.{name} must be finite and >= 0, got {v!r}")
+        if self.max_iter < 1:
+            raise ConfigError(f"NewtonConfig.max_iter must be >= 1, got {self.max_iter!r}")
+        if self.max_substeps < 0:
+            raise ConfigError(f"NewtonConfig.max_substeps must be >= 0, got {self.max_substeps!r}")
+
+
+Hypothesis = Literal["plane_stress", "plane_strain"]
+_SUPPORT_COMPONENTS = {"xy": (0, 1), "x": (0,), "y": (1,)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class MechanicsConfig:
+    """Configuration of :class:`mechanics.solver.MechanicsSolver`.
+
+    Parameters
+    ----------
+    materials
+        Region name -> material. Defaults to MODEL.md for ``cortical``, ``spongy``,
+        ``bone``, ``stem``, ``head``. Every region of the mesh needs an entry.
+    hypothesis
+        ``"plane_stress"`` (P33 = 0, MODEL.md) or ``"plane_strain"`` (lambda3 = 1).
+    thickness
+        Out-of-plane thickness of the slice (mm); internal forces and the spread of
+        the applied force scale with it.
+    newton
+        Newton settings.
+    load_boundary
+        Boundary that carries the applied force (uniform dead traction).
+    supports
+        Boundary name -> constrained components, ``"xy"`` (u = 0), ``"x"`` or
+        ``"y"`` (rollers). Default: ``{"fixed": "xy"}``.
+    intorder
+        Quadrature order on triangles (4: 6 points, exact for P2 linear elasticity).
+    """
+
+    materials: dict[str, Material] = field(default_factory=default_materials)
+    hypothesis: Hypothesis = "plane_stress"
+    thickness: float = 10.0
+    newton: NewtonConfig = field(default_factory=NewtonConfig)
+    load_boundary: str = "load"
+    supports: dict[str, str] = field(default_factory=lambda: {"fixed": "xy"})
+    intorder: int = 4
+
+    def __post_init__(self) -> None:
+        if self.hypothesis not in ("plane_stress", "plane_strain"):
+            raise ConfigError(
+                "MechanicsConfig.hypothesis must be 'plane_stress' or 'plane_strain', "
+                f"got {self.hypothesis!r}"
+            )
+        if not (math.isfinite(self.thickness) and self.thickness > 0.0):
+            raise ConfigError(
+                f"MechanicsConfig.thickness must be finite and > 0 mm, got {self.thickness!r}"
+            )
+        for name, mat in self.materials.items():
+            if not isinstance(mat, NeoHookeanBone | SaintVenantKirchhoff):
+                raise MaterialError(
+                    f"material for region {name!r} must be NeoHookeanBone or "
+                    f"SaintVenantKirchhoff, got {type(mat).__name__}"
+                )
+        for name, comp in self.supports.items():
+            if comp not in _SUPPORT_COMPONENTS:
+                raise ConfigError(
+                    f"MechanicsConfig.supports[{name!r}] must be one of "
+                    f"{sorted(_SUPPORT_COMPONENTS)}, got {comp!r}"
+                )
+        if not self.supports:
+            raise ConfigError("MechanicsConfig.supports is empty: the problem needs supports")
+        if self.intorder < 2:
+            raise ConfigError(f"MechanicsConfig.intorder must be >= 2, got {self.intorder!r}")
+
+    @staticmethod
+    def support_components(spec: str) -> tuple[int, ...]:
+        """Displacement components (0 = x, 1 = y) fixed by a support spec."""
+        return _SUPPORT_COMPONENTS[spec]

@@ -1,0 +1,633 @@
+"""Finite-strain P2 solver for density-weighted bone and implants (MODEL.md).
+
+Displacement: P2 vector field (``skfem.ElementVector(skfem.ElementTriP2())``) on
+the linear triangles of a :class:`~mechanics.mesh.TaggedMesh`. The dof layout is
+scikit-fem's: ``u[2*s + c]`` is component ``c`` (0 = x, 1 = y) of scalar P2 dof
+``s`` (vertices first, then edge midpoints), so vertex ``v`` carries
+``u[2*v : 2*v + 2]``.
+
+scikit-fem provides the bases (values, gradients), quadrature, dofs and facet
+bases; the residual and the consistent tangent are assembled here with
+``einsum`` on arrays ``(..., elements, quadrature points)`` into a CSR sparsity
+pattern built once (COO -> CSR index map reused by every assembly), because a
+per-call ``BilinearForm`` is too slow for Newton at ~120k dofs.
+
+The residual is ``r(u) = t * int P(F) : grad(v) dA - f_ext`` (N), with ``t`` the
+thickness and ``f_ext`` the applied force spread as a uniform dead traction over
+the load boundary: ``int_load t * (load / (t * L)) (cos a, sin a) . v ds``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import skfem
+
+from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
+from .errors import BoundaryError, DensityError, MaterialError, NewtonConvergenceError
+from .materials import Response, neo_hookean, saint_venant_kirchhoff
+from .mesh import BONE_REGIONS, TaggedMesh
+from .newton import NewtonResult, StepFailure, newton_solve
+from .projection import NodalP1, p1_at_quadrature
+
+
+@dataclass(frozen=True, kw_only=True, eq=False)
+class MechanicsSolution:
+    """Result of :meth:`MechanicsSolver.solve`.
+
+    Attributes
+    ----------
+    u
+        Displacement dofs (n_dofs,), mm (see the module docstring for the layout).
+    newton
+        The Newton result; check ``newton.converged``.
+    """
+
+    u: np.ndarray
+    newton: NewtonResult
+
+
+class _Pattern:
+    """A sparsity pattern built once from COO (rows, cols); assembles values into CSR."""
+
+    def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> None:
+        keys = rows.astype(np.int64).ravel() * shape[1] + cols.astype(np.int64).ravel()
+        ukeys, self.inverse = np.unique(keys, return_inverse=True)
+        self.rows = ukeys // shape[1]
+        self.cols = ukeys % shape[1]
+        self.nnz = ukeys.size
+        self.shape = shape
+        self.indptr = np.concatenate([[0], np.cumsum(np.bincount(self.rows, minlength=shape[0]))])
+        self.indices = self.cols.astype(np.int32 if shape[1] < 2**31 else np.int64)
+
+    def data(self, values: np.ndarray) -> np.ndarray:
+        return np.bincount(self.inverse, weights=values.ravel(), minlength=self.nnz)
+
+    def assemble(self, values: np.ndarray) -> sp.csr_matrix:
+        return sp.csr_matrix((self.data(values), self.indices, self.indptr), shape=self.shape)
+
+    def restrict(self, row_keep: np.ndarray, col_keep: np.ndarray):
+        """Sub-pattern on kept rows/cols: returns (selector into data, indices, indptr, shape)."""
+        rmap = np.full(self.shape[0], -1, dtype=np.int64)
+        rmap[row_keep] = np.arange(row_keep.size)
+        cmap = np.full(self.shape[1], -1, dtype=np.int64)
+        cmap[col_keep] = np.arange(col_keep.size)
+        r, c = rmap[self.rows], cmap[self.cols]
+        sel = np.flatnonzero((r >= 0) & (c >= 0))
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(r[sel], minlength=row_keep.size))])
+        return sel, c[sel].astype(np.int32), indptr, (row_keep.size, col_keep.size)
+
+
+class MechanicsSolver:
+    """Quasi-static finite-strain solver on a tagged triangle mesh.
+
+    Parameters
+    ----------
+    tmesh
+        Mesh with material regions and boundaries (``config.supports`` boundaries
+        are required; the load boundary is required when a load is applied).
+    config
+        Materials, plane stress/strain, thickness, Newton settings.
+
+    Attributes
+    ----------
+    coupling_nodes
+        (N,) sorted vertex indices of bone elements (regions in ``BONE_REGIONS``):
+        where the nodal density and psi live.
+    n_coupling
+        N.
+    n_dofs
+        Number of displacement dofs.
+    free_dofs, fixed_dofs
+        Dof indices without / with a Dirichlet condition (u = 0).
+    zone_node_weights
+        zone -> (N,) ``int_zone phi_i dA`` (mm^2; vertices outside bone get none).
+    """
+
+    def __init__(self, tmesh: TaggedMesh, config: MechanicsConfig | None = None) -> None:
+        config = MechanicsConfig() if config is None else config
+        self.tmesh, self.config = tmesh, config
+        tmesh.validate()
+        missing = [r for r in tmesh.regions if r not in config.materials]
+        if missing:
+            raise MaterialError(
+                f"region(s) {missing} have no material; materials are given for "
+                f"{sorted(config.materials)}"
+            )
+        for name in config.supports:
+            if name not in tmesh.boundaries:
+                raise BoundaryError(
+                    f"support boundary {name!r} is missing; the mesh has boundaries "
+                    f"{sorted(tmesh.boundaries)}"
+                )
+            if np.asarray(tmesh.boundaries[name]).size == 0:
+                raise BoundaryError(f"support boundary {name!r} is empty")
+        mesh = tmesh.mesh
+        self.mesh = mesh
+        self.hypothesis = config.hypothesis
+        self.thickness = float(config.thickness)
+        n_el = tmesh.n_elements
+
+        # --- bases and quadrature (scikit-fem) ---------------------------------
+        self.basis = skfem.Basis(
+            mesh, skfem.ElementVector(skfem.ElementTriP2()), intorder=config.intorder
+        )
+        self.sbasis = skfem.Basis(mesh, skfem.ElementTriP2(), intorder=config.intorder)
+        sdofs = self.sbasis.element_dofs  # (6, E)
+        edofs = (2 * sdofs[:, None, :] + np.arange(2)[None, :, None]).reshape(12, n_el)
+        assert np.array_equal(edofs, self.basis.element_dofs)
+        self.edofs = edofs.astype(np.int64)
+        self.n_dofs = int(self.basis.N)
+        self.dN = np.array([self.sbasis.basis[i][0].grad for i in range(6)])  # (6, 2, E, Q)
+        self.dx = self.sbasis.dx  # (E, Q)
+        self.n_qp = self.dx.shape[1]
+        self.phi1 = p1_at_quadrature(self.sbasis.X)  # (3, Q)
+
+        # --- materials per element --------------------------------------------
+        region_of = tmesh.element_region_names()
+        lam = np.empty(n_el)
+        mu = np.empty(n_el)
+        is_svk = np.zeros(n_el, dtype=bool)
+        is_bone = np.zeros(n_el, dtype=bool)
+        n_exp = np.zeros(n_el)
+        rho_ref = np.ones(n_el)
+        for name, idx in tmesh.regions.items():
+            mat = config.materials[name]
+            if name in BONE_REGIONS and not isinstance(mat, NeoHookeanBone):
+                raise MaterialError(
+                    f"bone region {name!r} needs a NeoHookeanBone material, got "
+                    f"{type(mat).__name__}"
+                )
+            lam[idx], mu[idx] = mat.lam, mat.mu
+            if isinstance(mat, SaintVenantKirchhoff):
+                is_svk[idx] = True
+            if name in BONE_REGIONS:
+                is_bone[idx] = True
+                n_exp[idx], rho_ref[idx] = mat.n, mat.rho_ref
+        self.region_of = region_of
+        self.bone_elements = np.flatnonzero(is_bone)
+        self._groups = []
+        for law, mask in ((saint_venant_kirchhoff, is_svk), (neo_hookean, ~is_svk)):
+            el = np.flatnonzero(mask)
+            if el.size:
+                self._groups.append((law, el, lam[el, None], mu[el, None]))
+        self._n_bone = n_exp[self.bone_elements, None]
+        self._lam_bone = lam[self.bone_elements, None]
+        self._mu_bone = mu[self.bone_elements, None]
+        self._rho_ref_bone = rho_ref[self.bone_elements, None]
+
+        # --- coupling nodes, density interpolation, psi projection -----------
+        self.coupling_nodes = np.unique(mesh.t[:, self.bone_elements]).astype(np.int64)
+        self.n_coupling = int(self.coupling_nodes.size)
+        self.p1 = NodalP1(
+            mesh.t, self.bone_elements, self.coupling_nodes, self.phi1, self.dx[self.bone_elements]
+        )
+        self.zone_node_weights: dict[str, np.ndarray] = {}
+        vmap = np.full(mesh.p.shape[1], -1, dtype=np.int64)
+        vmap[self.coupling_nodes] = np.arange(self.n_coupling)
+        for zname, zel in tmesh.zones.items():
+            zel = np.asarray(zel, dtype=np.int64)
+            loc = vmap[mesh.t[:, zel]]  # (3, nz)
+            w = self.phi1[:, None, :] * self.dx[zel][None]  # (3, nz, Q)
+            w = w.sum(axis=2)
+            keep = loc >= 0
+            self.zone_node_weights[zname] = np.bincount(
+                loc[keep], weights=w[keep], minlength=self.n_coupling
+            )
+
+        # --- sparsity patterns ------------------------------------------------
+        rows = np.broadcast_to(edofs[:, None, :], (12, 12, n_el))
+        cols = np.broadcast_to(edofs[None, :, :], (12, 12, n_el))
+        self._K = _Pattern(rows, cols, (self.n_dofs, self.n_dofs))
+        eb = edofs[:, self.bone_elements]
+        loc = self.p1.local
+        self._dRdrho = _Pattern(
+            np.broadcast_to(eb[:, None, :], (12, 3, eb.shape[1])),
+            np.broadcast_to(loc[None, :, :], (12, 3, eb.shape[1])),
+            (self.n_dofs, self.n_coupling),
+        )
+        self._dpsidu = _Pattern(
+            np.broadcast_to(loc[:, None, :], (3, 12, eb.shape[1])),
+            np.broadcast_to(eb[None, :, :], (3, 12, eb.shape[1])),
+            (self.n_coupling, self.n_dofs),
+        )
+
+        # --- Dirichlet dofs ---------------------------------------------------
+        fixed = []
+        for name, spec in config.supports.items():
+            d = self.basis.get_dofs(facets=np.asarray(tmesh.boundaries[name], dtype=np.int64))
+            comps = MechanicsConfig.support_components(spec)
+            fixed.append(_component_dofs(d, comps))
+        self.fixed_dofs = np.unique(np.concatenate(fixed)).astype(np.int64)
+        self.free_dofs = np.setdiff1d(np.arange(self.n_dofs), self.fixed_dofs).astype(np.int64)
+        self._free_sel, ind, ptr, shp = self._K.restrict(self.free_dofs, self.free_dofs)
+        self._free_csr = (ind, ptr, shp)
+
+        # --- load boundary (lazily required) ----------------------------------
+        self._load_shape: np.ndarray | None = None
+        self._load_error: str | None = None
+        lb = config.load_boundary
+        if lb not in tmesh.boundaries:
+            self._load_error = (
+                f"load boundary {lb!r} is missing; the mesh has boundaries "
+                f"{sorted(tmesh.boundaries)}"
+            )
+        elif np.asarray(tmesh.boundaries[lb]).size == 0:
+            self._load_error = f"load boundary {lb!r} is empty"
+        else:
+            fb = skfem.FacetBasis(
+                mesh,
+                skfem.ElementTriP2(),
+                facets=np.asarray(tmesh.boundaries[lb], dtype=np.int64),
+                intorder=config.intorder,
+            )
+            g = skfem.LinearForm(lambda v, w: v).assemble(fb)  # int phi_s ds
+            self.load_length = float(g.sum())
+            self._load_shape = g / self.load_length  # sums to 1
+
+    # ------------------------------------------------------------------ checks
+    def check_density(self, rho: np.ndarray | None) -> np.ndarray:
+        """Validate a nodal density (N,) and return it as float array.
+
+        ``None`` means the reference density of each bone material.
+        """
+        if rho is None:
+            return self._default_rho()
+        rho = np.asarray(rho, dtype=float)
+        if rho.shape != (self.n_coupling,):
+            raise DensityError(
+                f"density must have shape ({self.n_coupling},) (one value per coupling node), "
+                f"got {rho.shape}"
+            )
+        bad = ~np.isfinite(rho)
+        if bad.any():
+            raise DensityError(
+                f"density has {int(bad.sum())} non-finite value(s) (first at coupling node "
+                f"{int(np.flatnonzero(bad)[0])})"
+            )
+        bad = rho <= 0.0
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DensityError(
+                f"density must be > 0; {int(bad.sum())} value(s) <= 0 (first: rho[{i}] = {rho[i]})"
+            )
+        return rho
+
+    def _default_rho(self) -> np.ndarray:
+        if self.n_coupling == 0:
+            return np.zeros(0)
+        # Reference density at each node (first bone material touching it).
+        r = np.zeros(self.n_coupling)
+        r[self.p1.local.ravel()] = np.broadcast_to(
+            self._rho_ref_bone[:, 0][None, :], self.p1.local.shape
+        ).ravel()
+        return r
+
+    def _check_u(self, u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float)
+        if u.shape != (self.n_dofs,):
+            raise ValueError(f"u must have shape ({self.n_dofs},), got {u.shape}")
+        return u
+
+    # ------------------------------------------------------------------ kernels
+    def _grad(self, u: np.ndarray) -> np.ndarray:
+        """Deformation gradient at quadrature points, (2, 2, E, Q)."""
+        ue = u[self.edofs].reshape(6, 2, -1)  # (s, a, E)
+        F = np.einsum("sae,sjeq->ajeq", ue, self.dN)
+        F[0, 0] += 1.0
+        F[1, 1] += 1.0
+        return F
+
+    def _density_factor(self, rho: np.ndarray):
+        """Density factor w = (rho/rho*)^n at bone quadrature points and dw/drho, (Eb, Q)."""
+        rq = self.p1.to_quadrature(rho)
+        w = (rq / self._rho_ref_bone) ** self._n_bone
+        return w, self._n_bone * w / rq
+
+    def _responses(self, F: np.ndarray) -> list[tuple[np.ndarray, Response]]:
+        out = []
+        for law, el, lam, mu in self._groups:
+            out.append((el, law(F[:, :, el], lam, mu, self.hypothesis)))
+        return out
+
+    def _stress(self, u: np.ndarray, rho: np.ndarray, tangent: bool):
+        """P (2,2,E,Q), A (2,2,2,2,E,Q) or None, with density weighting; checks J."""
+        F = self._grad(u)
+        n_el = F.shape[2]
+        P = np.empty((2, 2, n_el, self.n_qp))
+        A = np.empty((2, 2, 2, 2, n_el, self.n_qp)) if tangent else None
+        bad = False
+        for el, r in self._responses(F):
+            P[:, :, el] = r.P
+            if tangent:
+                A[:, :, :, :, el] = r.A
+            if not np.all(r.J > 0.0) or not np.all(np.isfinite(r.lambda3)):
+                bad = True
+        if bad:
+            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+        if self.bone_elements.size:
+            w, _ = self._density_factor(rho)
+            be = self.bone_elements
+            P[:, :, be] *= w
+            if tangent:
+                A[:, :, :, :, be] *= w
+        if not np.all(np.isfinite(P)):
+            raise StepFailure("non-finite stress")
+        return P, A
+
+    def _assemble_vector(self, P: np.ndarray) -> np.ndarray:
+        re = np.einsum("sjeq,ajeq,eq->sae", self.dN, P, self.dx * self.thickness)
+        return np.bincount(
+            self.edofs.ravel(), weights=re.reshape(12, -1).ravel(), minlength=self.n_dofs
+        )
+
+    def _element_stiffness(self, A: np.ndarray) -> np.ndarray:
+        Aw = A * (self.dx * self.thickness)
+        B = np.einsum("ajbleq,tleq->ajbteq", Aw, self.dN, optimize=True)
+        ke = np.einsum("sjeq,ajbteq->sabte", self.dN, B, optimize=True)
+        # local index i = 2 s + a, j = 2 t + b  -> (s, a, t, b, E)
+        return np.ascontiguousarray(ke.transpose(0, 1, 3, 2, 4))
+
+    # ------------------------------------------------------------------ hooks
+    def external_force(self, load: float, angle_deg: float = -90.0) -> np.ndarray:
+        """Consistent nodal forces (n_dofs,) of a total force ``load`` (N) at ``angle_deg``."""
+        if not (np.isfinite(load) and np.isfinite(angle_deg)):
+            raise ValueError(f"load and angle must be finite, got {load!r}, {angle_deg!r}")
+        f = np.zeros(self.n_dofs)
+        if load == 0.0:
+            return f
+        if self._load_shape is None:
+            raise BoundaryError(self._load_error)
+        a = np.deg2rad(angle_deg)
+        f[0::2] = load * np.cos(a) * self._load_shape
+        f[1::2] = load * np.sin(a) * self._load_shape
+        return f
+
+    def internal_force(self, u: np.ndarray, rho: np.ndarray | None = None) -> np.ndarray:
+        """``t * int P : grad v dA`` (n_dofs,), N."""
+        u, rho = self._check_u(u), self.check_density(rho)
+        P, _ = self._stress_or_raise(u, rho, False)
+        return self._assemble_vector(P)
+
+    def _stress_or_raise(self, u, rho, tangent):
+        try:
+            return self._stress(u, rho, tangent)
+        except StepFailure as exc:
+            raise ValueError(f"inadmissible displacement: {exc}") from None
+
+    def residual(
+        self, u: np.ndarray, rho: np.ndarray | None, load: float, angle_deg: float = -90.0
+    ) -> np.ndarray:
+        """Full residual ``f_int(u, rho) - f_ext(load, angle)`` (n_dofs,), N.
+
+        Rows of fixed dofs hold the reactions; restrict to ``free_dofs`` for the
+        equations.
+        """
+        return self.internal_force(u, rho) - self.external_force(load, angle_deg)
+
+    def tangent(self, u: np.ndarray, rho: np.ndarray | None = None) -> sp.csr_matrix:
+        """Consistent tangent d residual / d u, csr (n_dofs, n_dofs), no BCs applied."""
+        u, rho = self._check_u(u), self.check_density(rho)
+        _, A = self._stress_or_raise(u, rho, True)
+        return self._K.assemble(self._element_stiffness(A))
+
+    def dresidual_drho(self, u: np.ndarray, rho: np.ndarray | None = None) -> sp.csr_matrix:
+        """Exact d residual / d rho, csr (n_dofs, N)."""
+        u, rho = self._check_u(u), self.check_density(rho)
+        if self.n_coupling == 0:
+            return sp.csr_matrix((self.n_dofs, 0))
+        be = self.bone_elements
+        F = self._grad(u)[:, :, be]
+        r = self._bone_response(F)
+        _, dw = self._density_factor(rho)
+        G = np.einsum(
+            "sjeq,ajeq,eq,kq->saek",
+            self.dN[:, :, be],
+            r.P,
+            dw * self.dx[be] * self.thickness,
+            self.phi1,
+        )
+        # (s, a, E, k) -> (12, 3, E)
+        vals = G.reshape(12, be.size, 3).transpose(0, 2, 1)
+        return self._dRdrho.assemble(np.ascontiguousarray(vals))
+
+    def _bone_response(self, F_bone: np.ndarray) -> Response:
+        lam, mu = self._lam_bone, self._mu_bone
+        r = neo_hookean(F_bone, lam, mu, self.hypothesis)
+        if not (np.all(r.J > 0) and np.all(np.isfinite(r.lambda3))):
+            raise ValueError("inadmissible displacement: J <= 0 at some bone quadrature point")
+        return r
+
+    def psi_quadrature(self, u: np.ndarray) -> np.ndarray:
+        """Return the base energy psi_neo (MPa) at bone quadrature points, (Eb, Q)."""
+        u = self._check_u(u)
+        return self._bone_response(self._grad(u)[:, :, self.bone_elements]).psi
+
+    def psi_nodal(self, u: np.ndarray) -> np.ndarray:
+        """Nodal psi_neo (N,), MPa, by the lumped P1 L2 projection over bone elements."""
+        if self.n_coupling == 0:
+            return np.zeros(0)
+        return self.p1.project(self.psi_quadrature(u))
+
+    def dpsi_du(self, u: np.ndarray) -> sp.csr_matrix:
+        """Exact d psi_nodal / d u, csr (N, n_dofs) (d psi_neo / dF = P without density)."""
+        u = self._check_u(u)
+        if self.n_coupling == 0:
+            return sp.csr_matrix((0, self.n_dofs))
+        be = self.bone_elements
+        r = self._bone_response(self._grad(u)[:, :, be])
+        G = np.einsum("kq,ajeq,sjeq,eq->kesa", self.phi1, r.P, self.dN[:, :, be], self.dx[be])
+        inv_w = 1.0 / self.p1.weights
+        G = G * inv_w[self.p1.local][:, :, None, None]
+        vals = G.reshape(3, be.size, 12).transpose(0, 2, 1)
+        return self._dpsidu.assemble(np.ascontiguousarray(vals))
+
+    # ------------------------------------------------------------------ solve
+    def solve(
+        self,
+        rho: np.ndarray | None,
+        load: float,
+        angle_deg: float = -90.0,
+        u0: np.ndarray | None = None,
+        *,
+        raise_on_failure: bool = False,
+    ) -> MechanicsSolution:
+        """Solve for static equilibrium under a total force ``load`` (N) at ``angle_deg`` from +x.
+
+        Parameters
+        ----------
+        rho
+            Nodal density (N,) on ``coupling_nodes`` (None: reference density).
+        load
+            Total force (N), spread uniformly (dead traction) over the load boundary
+            and the thickness.
+        angle_deg
+            Direction in degrees from +x (-90: -y).
+        u0
+            Initial guess (e.g. the previous solution); fixed dofs are set to 0.
+        raise_on_failure
+            Raise :class:`~mechanics.errors.NewtonConvergenceError` instead of
+            returning a non-converged result.
+        """
+        f = self.external_force(load, angle_deg)
+        return self.solve_with_force(rho, f, u0, raise_on_failure=raise_on_failure)
+
+    def solve_with_force(
+        self,
+        rho: np.ndarray | None,
+        f_ext: np.ndarray,
+        u0: np.ndarray | None = None,
+        *,
+        u_fixed: np.ndarray | None = None,
+        raise_on_failure: bool = False,
+    ) -> MechanicsSolution:
+        """Equilibrium ``f_int(u) = f_ext`` for a given nodal force vector.
+
+        ``u_fixed`` (n_dofs,) optionally prescribes nonzero values on the fixed
+        dofs (default 0). Substepping scales ``f_ext`` and ``u_fixed`` together.
+        """
+        rho = self.check_density(rho)
+        f_ext = np.asarray(f_ext, dtype=float)
+        if f_ext.shape != (self.n_dofs,):
+            raise ValueError(f"f_ext must have shape ({self.n_dofs},), got {f_ext.shape}")
+        u0 = np.zeros(self.n_dofs) if u0 is None else self._check_u(u0)
+        fixed_vals = (
+            np.zeros(self.fixed_dofs.size)
+            if u_fixed is None
+            else self._check_u(u_fixed)[self.fixed_dofs]
+        )
+        free = self.free_dofs
+        ind, ptr, shp = self._free_csr
+
+        def evaluate(u: np.ndarray, s: float):
+            P, A = self._stress(u, rho, True)
+            r = self._assemble_vector(P) - s * f_ext
+            data = self._K.data(self._element_stiffness(A))[self._free_sel]
+            return r, sp.csr_matrix((data, ind, ptr), shape=shp)
+
+        f_norm = float(np.linalg.norm(f_ext[free]))
+        if u_fixed is not None:
+            # Scale of the reactions of the prescribed motion for the relative test.
+            f_norm = max(f_norm, float(np.linalg.norm(self._reaction_scale(fixed_vals, rho))))
+        u, res = newton_solve(
+            evaluate, u0, free, self.fixed_dofs, fixed_vals, f_norm, self.config.newton
+        )
+        if raise_on_failure and not res.converged:
+            raise NewtonConvergenceError(f"mechanics Newton failed: {res.message}", res)
+        return MechanicsSolution(u=u, newton=res)
+
+    def _reaction_scale(self, fixed_vals: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        u = np.zeros(self.n_dofs)
+        u[self.fixed_dofs] = fixed_vals
+        K0 = self.tangent(np.zeros(self.n_dofs), rho)
+        return (K0 @ u)[self.fixed_dofs]
+
+    # ------------------------------------------------------------------ outputs
+    def outputs(self, u: np.ndarray, rho: np.ndarray | None = None) -> dict:
+        """Post-processed fields of a solution.
+
+        Returns
+        -------
+        dict with
+            ``cauchy`` (n_elements, 3, 3) Cauchy stress (MPa), element average;
+            ``von_mises`` (n_elements,) element average of the quadrature values
+            (sigma_zz included; it is 0 in plane stress);
+            ``green_lagrange`` (n_elements, 3, 3) Green-Lagrange strain (E33 from
+            lambda3);
+            ``strain_eq`` (n_elements,) equivalent strain sqrt(2/3 dev E : dev E);
+            ``lambda3`` (n_elements,); ``psi_neo`` (n_elements,) base energy (MPa,
+            NaN outside bone); ``psi_nodal`` (N,);
+            ``von_mises_nodal``, ``strain_eq_nodal`` (n_vertices,) lumped P1
+            projections over all elements;
+            ``zone_von_mises``, ``zone_strain_eq``, ``zone_psi``, ``zone_density``:
+            zone -> area average (quadrature) of the field;
+            ``load_displacement`` (2,) mean displacement over the load boundary (mm)
+            (NaN if there is none); ``max_von_mises`` float.
+        """
+        u, rho = self._check_u(u), self.check_density(rho)
+        F = self._grad(u)
+        n_el, Q = F.shape[2], self.n_qp
+        P, _ = self._stress_or_raise(u, rho, False)
+        l3 = np.empty((n_el, Q))
+        psi = np.full((n_el, Q), np.nan)
+        for el, r in self._responses(F):
+            l3[el] = r.lambda3
+        sig = np.zeros((3, 3, n_el, Q))
+        J = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * l3
+        sig[:2, :2] = np.einsum("aJeq,bJeq->abeq", P, F) / J
+        if self.hypothesis == "plane_strain":
+            P33 = np.empty((n_el, Q))
+            for el, r in self._responses(F):
+                P33[el] = r.P33
+            if self.bone_elements.size:
+                P33[self.bone_elements] *= self._density_factor(rho)[0]
+            sig[2, 2] = P33 * l3 / J
+        s = sig
+        vm = np.sqrt(
+            0.5 * ((s[0, 0] - s[1, 1]) ** 2 + (s[1, 1] - s[2, 2]) ** 2 + (s[2, 2] - s[0, 0]) ** 2)
+            + 3.0 * s[0, 1] ** 2
+        )
+        E = np.zeros((3, 3, n_el, Q))
+        E[:2, :2] = 0.5 * (np.einsum("kaeq,kbeq->abeq", F, F) - np.eye(2)[:, :, None, None])
+        E[2, 2] = 0.5 * (l3**2 - 1.0)
+        trE = E[0, 0] + E[1, 1] + E[2, 2]
+        dev = E - trE / 3.0 * np.eye(3)[:, :, None, None]
+        eq = np.sqrt(2.0 / 3.0 * np.einsum("abeq,abeq->eq", dev, dev))
+        if self.bone_elements.size:
+            psi[self.bone_elements] = self._bone_response(F[:, :, self.bone_elements]).psi
+        dx = self.dx
+        area = dx.sum(axis=1)
+
+        def emean(f):
+            return (f * dx).sum(axis=-1) / area
+
+        all_p1 = self._all_p1()
+        out = {
+            "cauchy": np.moveaxis(emean(sig), (0, 1), (1, 2)),
+            "von_mises": emean(vm),
+            "green_lagrange": np.moveaxis(emean(E), (0, 1), (1, 2)),
+            "strain_eq": emean(eq),
+            "lambda3": emean(l3),
+            "psi_neo": emean(psi),
+            "psi_nodal": self.psi_nodal(u),
+            "von_mises_nodal": all_p1.project(vm),
+            "strain_eq_nodal": all_p1.project(eq),
+            "max_von_mises": float(vm.max()),
+        }
+        rho_q = np.full((n_el, Q), np.nan)
+        if self.bone_elements.size:
+            rho_q[self.bone_elements] = self.p1.to_quadrature(rho)
+
+        def zavg(f):
+            res = {}
+            for z, zel in self.tmesh.zones.items():
+                zel = np.asarray(zel, dtype=np.int64)
+                res[z] = float((f[zel] * dx[zel]).sum() / dx[zel].sum()) if zel.size else np.nan
+            return res
+
+        out["zone_von_mises"] = zavg(vm)
+        out["zone_strain_eq"] = zavg(eq)
+        out["zone_psi"] = zavg(psi)
+        out["zone_density"] = zavg(rho_q)
+        if self._load_shape is not None:
+            out["load_displacement"] = np.array(
+                [self._load_shape @ u[0::2], self._load_shape @ u[1::2]]
+            )
+        else:
+            out["load_displacement"] = np.full(2, np.nan)
+        return out
+
+    def _all_p1(self) -> NodalP1:
+        if not hasattr(self, "_p1_all"):
+            allv = np.arange(self.mesh.p.shape[1])
+            self._p1_all = NodalP1(
+                self.mesh.t, np.arange(self.tmesh.n_elements), allv, self.phi1, self.dx
+            )
+        return self._p1_all
+
+
+def _component_dofs(dofs: skfem.assembly.DofsView, comps: tuple[int, ...]) -> np.ndarray:
+    names = {0: "u^1", 1: "u^2"}
+    return np.concatenate([dofs.all(names[c]) for c in comps])
