@@ -7,43 +7,50 @@ trapezoidal)::
     g(x) = x - b_j - h theta Gamma(x) = 0,   b_j = rho_j + h (1 - theta) Gamma(rho_j)
 
 **How the bounds enter.** For ``m > n`` and ``psi >= 0``, ``dGamma/drho <= 0``, so
-``g`` is strictly increasing (``g' >= 1``) and the sub-step has exactly one
-solution of the variational inequality on ``K = [rho_min, rho_max]``:
+``g`` is strictly increasing (``g' >= 1``) and each sub-step has exactly one
+solution of the variational inequality on ``K = [rho_min, rho_max]``::
 
     x in K,  g(x) (v - x) >= 0  for all v in K,
 
 which (g monotone) is the projection onto ``K`` of the unconstrained root:
 ``x = rho_min`` if ``g(rho_min) >= 0``, ``x = rho_max`` if ``g(rho_max) <= 0``,
 else the root inside. The derivative of the update is zero at an active bound.
-The same solution is the zero of the (natural-map) residual::
+Equivalently ``x`` is the zero of the natural-map residual
+``x - P(b_j + h theta Gamma(x))`` with ``P`` the clip to ``K``.
 
-    r(rho) = rho - P(b + h theta Gamma(P(rho))),   P = clip to K
+**Residuals for a monolithic Newton** (:func:`residual`, :func:`residual_jacobian`),
+both zero exactly at the result of :func:`step`, with diagonal derivatives:
 
-which is what :func:`residual` returns (``P(rho)`` inside Gamma makes it defined
-for any finite iterate rho, also outside the bounds or negative; its zeros are
-unchanged because they lie in K), and :func:`residual_jacobian` returns its
-(generalized, semismooth-Newton) derivative: ``dr/drho = 1``, ``dr/dpsi = 0`` where
-a bound is active; ``dr/drho = 1 - h theta dGamma/drho``, ``dr/dpsi = -db/dpsi - h
-theta dGamma/dpsi`` inside. With ``substeps > 1`` the first ``substeps - 1`` sub-steps
-are computed by the same solver (they depend on rho_k and psi only) and the
-residual is that of the last sub-step; ``db/dpsi`` carries their derivative.
+- ``form="reduced"`` (default): ``r = rho - Phi(rho_k, psi)`` with ``Phi`` the update
+  of :func:`step` (the local problem solved exactly, like a return mapping in
+  plasticity); ``dr/drho = 1``, ``dr/dpsi = -dPhi/dpsi`` (the consistent tangent,
+  zero at active bounds). Newton on it is exact in rho for a given psi, whatever
+  ``H``, the bounds or the integrator, so it adds no nonlinearity to the coupled
+  Newton. Costs one local solve (a few vectorized iterations) per evaluation.
+- ``form="natural"``: ``r = rho - P(b + h theta Gamma(P(rho)))`` for the last
+  sub-step (``b`` from the first ``substeps - 1`` sub-steps of :func:`step`);
+  ``P(rho)`` inside Gamma keeps it defined for any finite iterate. Its generalized
+  (semismooth) derivative: ``dr/drho = 1``, ``dr/dpsi = 0`` where ``z = b + h theta
+  Gamma`` is at or beyond a bound; ``dr/drho = 1 - h theta dGamma/drho``, ``dr/dpsi =
+  -(db/dpsi + h theta dGamma/dpsi)`` inside. No local solve, but a plain Newton on it
+  can cycle between the bounds when ``h c`` is large; use it with a line search.
 
-**The local solve** is a safeguarded Newton (``rtsafe``-style) on the bracket
-``[rho_min, rho_max]`` of every free node at once (no Python loop over nodes):
-a Newton step that leaves the current bracket, or does not halve the step,
-is replaced by bisection, so it converges for any ``H >= 0`` (``g`` is concave
-and increasing, so Newton alone is monotone after at most one overshoot).
-Convergence: Newton step ``|dx| <= tol * x`` or bracket width ``<= tol * x``;
-at the result ``r`` is zero up to round-off ``~ eps * H * |Gamma|``.
+**The local solve** runs on every free node at once (no Python loop over nodes):
+Newton on the scaled residual ``G = (x/rho*)^(m-n) g`` (see :func:`_solve`),
+safeguarded by bisection on the bracket ``[rho_min, rho_max]`` (rtsafe), so it
+converges for any ``H >= 0``. Convergence: Newton step ``|dx| <= tol * x`` or
+bracket width ``<= tol * x``; at the result the natural residual is zero up to
+round-off ``~ eps * (rho + H c (psi + psi*))``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
-from biology.params import BiologyParams
+from biology.params import BiologyInputError, BiologyParams
 from biology.source import (
     _source_and_derivatives,
     as_nodal,
@@ -82,6 +89,10 @@ class BiologyStep:
     at_upper: np.ndarray
 
 
+#: Newton iterations before the rtsafe rule "bisect unless the step halves" applies.
+_PURE_NEWTON = 8
+
+
 def _theta(p: BiologyParams) -> float:
     return 1.0 if p.integrator == "backward_euler" else 0.5
 
@@ -97,11 +108,12 @@ def _base(
     return rho_j + w * gamma, w * g_psi, 1.0 + w * g_rho
 
 
-def _g(
-    x: np.ndarray, b: np.ndarray, psi: np.ndarray, ht: float, p: BiologyParams
+def _scaled_g(
+    x: np.ndarray, B: np.ndarray, K: np.ndarray, q: float, rho_ref: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    gamma, g_rho, _ = _source_and_derivatives(x, psi, p)
-    return x - b - ht * gamma, 1.0 - ht * g_rho
+    """``G(x) = (x/rho*)^q (x - B) - K`` and ``G'(x)``; ``G = (x/rho*)^q g`` with ``q = m - n``."""
+    xq = np.power(x / rho_ref, q)
+    return xq * (x - B) - K, xq * (1.0 + q * (x - B) / x)
 
 
 def _solve(
@@ -109,15 +121,41 @@ def _solve(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:
     """Solve the variational inequality of ``g(x) = x - b - ht Gamma(x)`` on the bounds.
 
+    Newton runs on ``G(x) = (x/rho*)^(m-n) g(x) = (x/rho*)^(m-n) (x - B) - K`` with
+    ``B = b - ht c psi*`` and ``K = ht c psi``: same sign and root as ``g`` (positive
+    factor) but convex and increasing for ``x > max(B, 0)`` instead of dominated by the
+    ``rho^(n-m)`` pole, so Newton needs few iterations. Start: for ``m - n = 1`` ``G``
+    is a quadratic, solved in closed form (stable formula; Newton then only polishes);
+    otherwise ``x0`` is the smaller of two upper bounds of the root (from dropping
+    either term of ``G``), from which Newton on the convex ``G`` descends
+    monotonically. Safeguards: a Newton step leaving the current bracket is replaced by
+    bisection, and after ``_PURE_NEWTON`` iterations so is a step that does not halve.
     Returns ``(x, at_lower, at_upper, iterations, converged)``.
     """
+    q = p.m - p.n
+    B = b - ht * p.c * p.psi_ref
+    K = ht * p.c * psi
     n = b.shape[0]
     lo = np.full(n, p.rho_min)
     hi = np.full(n, p.rho_max)
-    g_lo, _ = _g(lo, b, psi, ht, p)
-    g_hi, _ = _g(hi, b, psi, ht, p)
-    at_lower = g_lo >= 0.0
-    at_upper = (g_hi <= 0.0) & ~at_lower
+    G_lo, _ = _scaled_g(lo, B, K, q, p.rho_ref)
+    G_hi, _ = _scaled_g(hi, B, K, q, p.rho_ref)
+    at_lower = G_lo >= 0.0
+    at_upper = (G_hi <= 0.0) & ~at_lower
+    if q == 1.0:  # x^2 - B x - K rho* = 0, positive root without cancellation
+        disc = np.sqrt(B * B + 4.0 * K * p.rho_ref)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x0 = np.where(B > 0.0, 0.5 * (B + disc), 2.0 * K * p.rho_ref / (disc - B))
+        x0 = np.where(np.isfinite(x0), x0, p.rho_min)
+    else:  # upper bounds of the root (G(x0) >= 0): Newton on the convex G descends
+        kq = K * p.rho_ref**q
+        with np.errstate(divide="ignore"):
+            d = np.power(kq, 1.0 / (q + 1.0))
+            x0 = np.where(
+                B > 0.0,
+                B + np.minimum(d, kq / np.power(np.abs(B), q)),
+                np.minimum(d, np.power(kq / np.abs(B), 1.0 / q)),
+            )
     x = np.clip(x0, p.rho_min, p.rho_max)
     x[at_lower] = p.rho_min
     x[at_upper] = p.rho_max
@@ -128,20 +166,21 @@ def _solve(
     xf = x[idx]
     a = lo[idx]
     c = hi[idx]
-    bf = b[idx]
-    qf = psi[idx]
+    Bf = B[idx]
+    Kf = K[idx]
     dx_old = c - a
     iterations = 0
     converged = False
     for it in range(1, p.max_iter + 1):
         iterations = it
-        g, dg = _g(xf, bf, qf, ht, p)
-        a = np.where(g < 0.0, xf, a)
-        c = np.where(g > 0.0, xf, c)
-        newton = g / dg
+        G, dG = _scaled_g(xf, Bf, Kf, q, p.rho_ref)
+        a = np.where(G < 0.0, xf, a)
+        c = np.where(G > 0.0, xf, c)
+        newton = G / dG
         xn = xf - newton
-        small = (g == 0.0) | (np.abs(newton) <= p.tol * xf)
-        bisect = ~small & ((xn <= a) | (xn >= c) | (np.abs(2.0 * newton) > np.abs(dx_old)))
+        small = (G == 0.0) | (np.abs(newton) <= p.tol * xf)
+        stall = (it > _PURE_NEWTON) & (np.abs(2.0 * newton) > np.abs(dx_old))
+        bisect = ~small & ((xn <= a) | (xn >= c) | stall)
         mid = 0.5 * (a + c)
         x_new = np.where(bisect, mid, np.clip(xn, a, c))
         dx = np.where(bisect, 0.5 * (c - a), newton)
@@ -151,7 +190,7 @@ def _solve(
         if not keep.any():
             converged = True
             break
-        idx, xf, a, c, bf, qf = idx[keep], x_new[keep], a[keep], c[keep], bf[keep], qf[keep]
+        idx, xf, a, c, Bf, Kf = idx[keep], x_new[keep], a[keep], c[keep], Bf[keep], Kf[keep]
         dx_old = dx[keep]
     return x, at_lower, at_upper, iterations, converged
 
@@ -227,6 +266,14 @@ def step(rho_k: object, psi: object, H: float, params: BiologyParams) -> Biology
     )
 
 
+_FORMS = ("reduced", "natural")
+
+
+def _check_form(form: str) -> None:
+    if form not in _FORMS:
+        raise BiologyInputError(f"form = {form!r} is not one of 'reduced', 'natural'")
+
+
 def _last_substep(rho: object, rho_k: object, psi: object, H: object, p: BiologyParams):
     r_k, q, h_macro = _check(rho_k, psi, H)
     x = as_nodal("rho", rho, n=r_k.shape[0])
@@ -242,13 +289,20 @@ def _last_substep(rho: object, rho_k: object, psi: object, H: object, p: Biology
 
 
 def residual(
-    rho: object, rho_k: object, psi: object, H: float, params: BiologyParams
+    rho: object,
+    rho_k: object,
+    psi: object,
+    H: float,
+    params: BiologyParams,
+    *,
+    form: Literal["reduced", "natural"] = "reduced",
 ) -> np.ndarray:
-    """Residual of the discrete mass balance, zero at the result of :func:`step`.
+    """Residual of the discrete mass balance per node, zero at the result of :func:`step`.
 
-    ``r = rho - P(b + h theta Gamma(P(rho), psi))`` per node (module docstring), with
-    ``P`` the clip to ``[rho_min, rho_max]``; for backward Euler with one sub-step
-    ``r = rho - P(rho_k + H Gamma(P(rho), psi))``.
+    ``form="reduced"``: ``r = rho - step(rho_k, psi, H, params).rho``;
+    ``form="natural"``: ``r = rho - P(b + h theta Gamma(P(rho), psi))`` (for backward
+    Euler with one sub-step ``r = rho - P(rho_k + H Gamma(P(rho), psi))``), with ``P``
+    the clip to ``[rho_min, rho_max]``. See the module docstring.
 
     Parameters
     ----------
@@ -256,29 +310,52 @@ def residual(
         Iterate for the density at the end of the step (N,), finite (any sign).
     rho_k, psi, H, params
         As in :func:`step`.
+    form
+        ``"reduced"`` (default) or ``"natural"``.
 
     Returns
     -------
     ndarray
         Residual (N,), kg/m^3.
     """
+    _check_form(form)
+    if form == "reduced":
+        x = as_nodal("rho", rho)
+        res = step(rho_k, psi, H, params)
+        if x.shape != res.rho.shape:
+            raise BiologyInputError(f"rho has shape {x.shape}, expected {res.rho.shape}")
+        return x - res.rho
     x, z, *_ = _last_substep(rho, rho_k, psi, H, params)
     return x - np.clip(z, params.rho_min, params.rho_max)
 
 
 def residual_jacobian(
-    rho: object, rho_k: object, psi: object, H: float, params: BiologyParams
+    rho: object,
+    rho_k: object,
+    psi: object,
+    H: float,
+    params: BiologyParams,
+    *,
+    form: Literal["reduced", "natural"] = "reduced",
 ) -> tuple[np.ndarray, np.ndarray]:
     """Diagonal derivatives ``(dr/drho, dr/dpsi)`` of :func:`residual`, each (N,).
 
-    Inside the bounds (``rho_min < rho < rho_max`` and ``rho_min < z < rho_max`` with
-    ``z`` the unprojected update): ``dr/drho = 1 - h theta dGamma/drho >= 1`` and
-    ``dr/dpsi = -(db/dpsi + h theta dGamma/dpsi)``. Where ``z`` is at or beyond a bound
-    (active): ``dr/drho = 1``, ``dr/dpsi = 0``. Where only ``rho`` is outside
-    the bounds: ``dr/drho = 1``. On a kink the one-sided value of the active side is
+    ``form="reduced"``: ``dr/drho = 1`` and ``dr/dpsi = -d rho_{k+1}/d psi`` (zero at
+    active bounds). ``form="natural"``: inside the bounds (``rho_min < rho < rho_max``
+    and ``rho_min < z < rho_max`` with ``z`` the unprojected update) ``dr/drho = 1 - h
+    theta dGamma/drho >= 1`` and ``dr/dpsi = -(db/dpsi + h theta dGamma/dpsi)``; where
+    ``z`` is at or beyond a bound ``dr/drho = 1``, ``dr/dpsi = 0``; where only ``rho``
+    is outside the bounds ``dr/drho = 1``. On a kink the value of the active side is
     used. Units: dr/drho dimensionless, dr/dpsi kg/m^3 per MPa.
     """
+    _check_form(form)
     p = params
+    if form == "reduced":
+        x = as_nodal("rho", rho)
+        res = step(rho_k, psi, H, p)
+        if x.shape != res.rho.shape:
+            raise BiologyInputError(f"rho has shape {x.shape}, expected {res.rho.shape}")
+        return np.ones_like(x), -res.drho_dpsi
     x, z, ht, g_rho, g_psi, db_dpsi = _last_substep(rho, rho_k, psi, H, p)
     chi_z = (z > p.rho_min) & (z < p.rho_max)
     chi_r = (x > p.rho_min) & (x < p.rho_max)

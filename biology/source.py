@@ -17,7 +17,7 @@ from biology.params import BiologyInputError, BiologyParams
 def _first_bad(name: str, arr: np.ndarray, bad: np.ndarray, what: str) -> None:
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise BiologyInputError(f"{name}[{i}] = {arr.flat[i]!r} {what}")
+        raise BiologyInputError(f"{name}[{i}] = {float(arr.flat[i])!r} {what}")
 
 
 def as_nodal(
