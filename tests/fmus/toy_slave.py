@@ -9,8 +9,9 @@ class Toy(VectorSlave):
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
         n = 5
-        self.add_real("x", size=n, causality="input", unit="1", description="input",
-                      start=1.0, positive=True)
+        self.add_real(
+            "x", size=n, causality="input", unit="1", description="input", start=1.0, positive=True
+        )
         self.add_real("a", causality="parameter", unit="1", description="gain", start=2.0)
         self.add_real("z", size=n, causality="output", unit="1", description="state")
         self.add_real("zsum", causality="output", unit="1", description="sum of z")

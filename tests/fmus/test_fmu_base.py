@@ -1,0 +1,131 @@
+"""The slave base class driven in-process through a toy slave (fast)."""
+
+import numpy as np
+import pytest
+from pythonfmu.enums import Fmi2Status
+
+from toy_slave import Toy
+
+
+def errors(slave):
+    msgs = [m for m in slave.log_queue if m.status == Fmi2Status.error]
+    slave.log_queue.clear()
+    return [m.msg for m in msgs]
+
+
+@pytest.fixture
+def toy(tmp_path):
+    t = Toy(instance_name="t", resources=str(tmp_path))
+    t.setup_experiment(0.0)
+    t.enter_initialization_mode()
+    t.exit_initialization_mode()
+    assert errors(t) == []
+    return t
+
+
+def test_get_set_real_are_vectorized_over_value_references(toy):
+    x = [toy.value_reference(f"x[{i}]") for i in range(1, 6)]
+    assert x == list(range(x[0], x[0] + 5))
+    toy.set_real(x[::-1], [1.0, 2.0, 3.0, 4.0, 5.0])
+    assert toy.get_real(x) == [5.0, 4.0, 3.0, 2.0, 1.0]
+    assert isinstance(toy.get_real(x), list)
+
+
+def test_bad_input_is_refused_with_a_message_naming_the_variable(toy):
+    vr = toy.value_reference("x[3]")
+    toy.set_real([vr - 1, vr], [7.0, -2.0])
+    (msg,) = errors(toy)
+    assert "x[3]" in msg and "-2.0" in msg and "positive" in msg
+    assert toy.get_real([vr - 1, vr]) == [1.0, 1.0]  # nothing stored
+    toy.set_real([vr], [float("nan")])
+    assert "x[3]" in errors(toy)[0]
+    toy.set_real([vr], [2.0])
+    assert errors(toy) == [] and toy.get_real([vr]) == [2.0]
+
+
+def test_outputs_and_unknown_references_cannot_be_set(toy):
+    toy.set_real([toy.value_reference("z[1]")], [1.0])
+    assert "z[1]" in errors(toy)[0]
+    assert toy.get_real([10_000]) == [pytest.approx(np.nan, nan_ok=True)]
+    assert "10000" in errors(toy)[0]
+    toy.set_real([toy.value_reference("a")], [5.0])  # parameters fixed after init
+    assert "a (parameter)" in errors(toy)[0]
+
+
+def test_calls_out_of_order_give_errors_not_exceptions(tmp_path):
+    t = Toy(instance_name="t", resources=str(tmp_path))
+    assert t.do_step(0.0, 0.1) is False
+    assert "exit_initialization_mode" in errors(t)[0]
+    t.exit_initialization_mode()
+    assert "instantiated" in errors(t)[0]
+    t.enter_initialization_mode()
+    t.exit_initialization_mode()
+    assert t.do_step(0.5, 0.1) is False and "differs" in errors(t)[0]
+    assert t.do_step(0.0, -1.0) is False and "step size" in errors(t)[0]
+    assert t.do_step(0.0, 0.1) is True
+
+
+def test_invalid_parameter_keeps_initialization_mode(tmp_path):
+    t = Toy(instance_name="t", resources=str(tmp_path))
+    t.enter_initialization_mode()
+    t.set_real([t.value_reference("a")], [-1.0])
+    t.exit_initialization_mode()
+    assert "a = -1.0" in errors(t)[0] and t.mode == "initialization"
+    t.set_real([t.value_reference("a")], [1.0])
+    t.exit_initialization_mode()
+    assert errors(t) == [] and t.mode == "step"
+
+
+def test_failed_step_is_discarded_with_state_unchanged(toy):
+    toy.set_integer([toy.n_real + 0], [1])  # refused after init: fixed parameter
+    assert errors(toy)
+    toy.do_step(0.0, 1.0)
+    before = toy._values.copy()
+    toy._int_values[0] = 1  # force the discard condition
+    assert toy.do_step(1.0, 1.0) is False
+    assert any(m.status == Fmi2Status.discard for m in toy.log_queue)
+    assert np.array_equal(toy._values, before) and toy.time == 1.0
+
+
+def test_state_save_restore_is_a_copy_and_bit_identical(toy):
+    toy.do_step(0.0, 0.3)
+    s = toy._get_fmu_state()
+    toy.do_step(0.3, 0.3)
+    a = toy._values.copy()
+    assert not np.array_equal(s["__values__"], a)  # not aliased
+    toy._set_fmu_state(s)
+    assert toy.time == 0.3
+    toy.do_step(0.3, 0.3)
+    assert np.array_equal(toy._values, a)
+
+
+def test_serialized_state_continues_identically_in_a_fresh_instance(toy, tmp_path):
+    toy.do_step(0.0, 0.3)
+    data = Toy._fmu_state_to_bytes(toy._get_fmu_state())
+    fresh = Toy(instance_name="u", resources=str(tmp_path))
+    fresh.guid = toy.guid
+    fresh._set_fmu_state(Toy._fmu_state_from_bytes(data))
+    assert errors(fresh) == []
+    toy.do_step(0.3, 0.3)
+    fresh.do_step(0.3, 0.3)
+    assert np.array_equal(toy._values, fresh._values)
+
+
+def test_state_of_another_fmu_is_refused(toy, tmp_path):
+    other = Toy(instance_name="u", resources=str(tmp_path))
+    other._set_fmu_state(toy._get_fmu_state())
+    assert "different FMU" in errors(other)[0]
+    other._set_fmu_state(Toy._fmu_state_from_bytes(b"garbage"))
+    assert "format" in errors(other)[0]
+
+
+def test_model_description_has_units_structure_and_capabilities(toy):
+    root = toy.to_xml()
+    cs = root.find("CoSimulation").attrib
+    assert cs["canGetAndSetFMUstate"] == "true" and cs["canSerializeFMUstate"] == "true"
+    svs = root.find("ModelVariables").findall("ScalarVariable")
+    outputs = [i + 1 for i, v in enumerate(svs) if v.get("causality") == "output"]
+    iu = [int(u.get("index")) for u in root.find("ModelStructure/InitialUnknowns")]
+    assert iu == outputs
+    assert all(v.find("Real").get("unit") for v in svs if v.find("Real") is not None)
+    assert all(v.get("initial") == "calculated" for v in svs if v.get("causality") == "output")
