@@ -3,7 +3,6 @@
 import numpy as np
 import pytest
 from pythonfmu.enums import Fmi2Status
-
 from toy_slave import Toy
 
 
