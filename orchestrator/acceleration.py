@@ -1,0 +1,270 @@
+"""Relaxation and acceleration of the coupling fixed point ``x = H(x)``.
+
+In every coupling iteration the master sends ``x_k`` into the participants and
+gets ``x~_k = H(x_k)`` back; the residual is ``r_k = x~_k - x_k``. An
+acceleration turns ``(x_k, x~_k)`` into the next input ``x_{k+1}``:
+
+- :class:`NoAcceleration`: ``x_{k+1} = x~_k`` (plain fixed point);
+- :class:`ConstantRelaxation`: ``x_{k+1} = x_k + omega r_k``;
+- :class:`AitkenRelaxation`: constant relaxation with the dynamic factor
+  ``omega_k = -omega_{k-1} r_{k-1}.(r_k - r_{k-1}) / |r_k - r_{k-1}|^2``; the
+  first iteration of a step uses the last factor of the previous step, capped
+  at the initial factor (as preCICE);
+- :class:`IQNILS`: interface quasi-Newton with inverse least squares
+  (Degroote et al. 2009): ``x_{k+1} = x~_k + W alpha`` with
+  ``alpha = argmin |V alpha + r_k|``, ``V`` the residual differences and ``W``
+  the output differences, newest first, optionally with the columns of the
+  last ``reuse`` macro steps; linearly dependent columns are dropped by a QR
+  filter (a column is dropped when its part orthogonal to the newer columns is
+  below ``filter_eps`` times its norm). The first iteration of a step uses
+  constant relaxation unless reused columns exist.
+
+Every acceleration clips its result to the bounds given by the master (density
+in ``[rho_min, rho_max]``, strain energy ``>= 0``), so a quasi-Newton step never
+sends a participant an inadmissible value. IQN-ILS works on the vector scaled
+entry by entry by ``scaling`` (set by the master per field) so that fields of
+different magnitudes weigh alike.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class Acceleration:
+    """Base class: the plain fixed point with bounds.
+
+    Attributes
+    ----------
+    omega
+        Relaxation factor used in the last update (``nan`` for quasi-Newton
+        updates).
+    """
+
+    def __init__(self) -> None:
+        self.lower: np.ndarray | None = None
+        self.upper: np.ndarray | None = None
+        self.scaling: np.ndarray | None = None
+        self.omega: float = 1.0
+        self._k = 0
+
+    def set_bounds(self, lower: np.ndarray | None, upper: np.ndarray | None) -> None:
+        """Entry-wise bounds applied to every update (None = unbounded)."""
+        self.lower = None if lower is None else np.asarray(lower, dtype=float)
+        self.upper = None if upper is None else np.asarray(upper, dtype=float)
+
+    def set_scaling(self, scaling: np.ndarray | None) -> None:
+        """Entry-wise positive scaling of the vector (used by quasi-Newton)."""
+        self.scaling = None if scaling is None else np.asarray(scaling, dtype=float)
+
+    def start_step(self) -> None:
+        """Start a new macro step."""
+        self._k = 0
+
+    def end_step(self, converged: bool = True) -> None:
+        """End of a macro step (quasi-Newton keeps columns for reuse)."""
+
+    def _clip(self, x: np.ndarray) -> np.ndarray:
+        if self.lower is not None or self.upper is not None:
+            x = np.clip(x, self.lower, self.upper)
+        return x
+
+    def update(self, x_in: np.ndarray, x_out: np.ndarray) -> np.ndarray:
+        """Next input from the input ``x_in`` and output ``x_out`` of this iteration."""
+        x = self._update(np.asarray(x_in, dtype=float), np.asarray(x_out, dtype=float))
+        self._k += 1
+        return self._clip(x)
+
+    def _update(self, x_in: np.ndarray, x_out: np.ndarray) -> np.ndarray:
+        self.omega = 1.0
+        return x_out.copy()
+
+
+class NoAcceleration(Acceleration):
+    """``x_{k+1} = x~_k``."""
+
+
+class ConstantRelaxation(Acceleration):
+    """``x_{k+1} = x_k + omega (x~_k - x_k)`` with a fixed ``omega``."""
+
+    def __init__(self, omega: float) -> None:
+        super().__init__()
+        self.omega = float(omega)
+        self._omega0 = float(omega)
+
+    def _update(self, x_in: np.ndarray, x_out: np.ndarray) -> np.ndarray:
+        self.omega = self._omega0
+        return x_in + self._omega0 * (x_out - x_in)
+
+
+class AitkenRelaxation(Acceleration):
+    """Dynamic (Aitken) under-relaxation; ``omega`` is the initial factor."""
+
+    def __init__(self, omega: float) -> None:
+        super().__init__()
+        self._omega0 = float(omega)
+        self.omega = float(omega)
+        self._r_prev: np.ndarray | None = None
+
+    def start_step(self) -> None:  # noqa: D102
+        super().start_step()
+        self.omega = float(np.sign(self.omega) * min(abs(self.omega), abs(self._omega0)))
+        if self.omega == 0.0:
+            self.omega = self._omega0
+        self._r_prev = None
+
+    def _update(self, x_in: np.ndarray, x_out: np.ndarray) -> np.ndarray:
+        r = x_out - x_in
+        if self.scaling is not None:
+            rs = r / self.scaling
+        else:
+            rs = r
+        if self._r_prev is not None:
+            dr = rs - self._r_prev
+            den = float(dr @ dr)
+            if den > 0.0:
+                self.omega = -self.omega * float(self._r_prev @ dr) / den
+        self._r_prev = rs
+        return x_in + self.omega * r
+
+
+class IQNILS(Acceleration):
+    """Interface quasi-Newton, inverse least squares (IQN-ILS).
+
+    Parameters
+    ----------
+    omega
+        Relaxation of the first iteration of a step (when no columns exist).
+    reuse
+        Number of past macro steps whose columns are kept (0: none).
+    filter_eps
+        QR filter threshold (relative), in (0, 1).
+    max_columns
+        At most this many columns (newest kept).
+    """
+
+    def __init__(
+        self, omega: float, reuse: int = 0, filter_eps: float = 1e-10, max_columns: int = 100
+    ) -> None:
+        super().__init__()
+        self._omega0 = float(omega)
+        self.omega = float(omega)
+        self.reuse = int(reuse)
+        self.filter_eps = float(filter_eps)
+        self.max_columns = int(max_columns)
+        self._V: list[np.ndarray] = []  # this step, newest first
+        self._W: list[np.ndarray] = []
+        self._old: list[tuple[list[np.ndarray], list[np.ndarray]]] = []  # newest first
+        self._r_prev: np.ndarray | None = None
+        self._xt_prev: np.ndarray | None = None
+        #: number of columns used in the last update, after filtering
+        self.n_columns = 0
+        #: number of columns dropped by the filter in the last update
+        self.n_filtered = 0
+
+    def start_step(self) -> None:  # noqa: D102
+        super().start_step()
+        self._V, self._W = [], []
+        self._r_prev = None
+        self._xt_prev = None
+
+    def end_step(self, converged: bool = True) -> None:  # noqa: D102
+        if self.reuse > 0 and self._V:
+            self._old.insert(0, (self._V, self._W))
+            del self._old[self.reuse :]
+        self._V, self._W = [], []
+
+    def _columns(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        V = list(self._V)
+        W = list(self._W)
+        for Vo, Wo in self._old:
+            V.extend(Vo)
+            W.extend(Wo)
+        return V[: self.max_columns], W[: self.max_columns]
+
+    def _update(self, x_in: np.ndarray, x_out: np.ndarray) -> np.ndarray:
+        s = self.scaling if self.scaling is not None else np.ones_like(x_in)
+        r = (x_out - x_in) / s
+        xt = x_out / s
+        if self._r_prev is not None:
+            self._V.insert(0, r - self._r_prev)
+            self._W.insert(0, xt - self._xt_prev)
+        self._r_prev = r
+        self._xt_prev = xt
+        V, W = self._columns()
+        if not V:
+            self.omega = self._omega0
+            self.n_columns = 0
+            self.n_filtered = 0
+            return x_in + self._omega0 * (x_out - x_in)
+        alpha, keep = _filtered_least_squares(np.column_stack(V), -r, self.filter_eps)
+        self.n_columns = int(keep.size)
+        self.n_filtered = len(V) - int(keep.size)
+        # drop filtered columns from this step's history as preCICE does
+        n_cur = len(self._V)
+        dropped = sorted(set(range(n_cur)) - set(keep.tolist()), reverse=True)
+        for j in dropped:
+            del self._V[j]
+            del self._W[j]
+        Wm = np.column_stack([W[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
+        self.omega = float("nan")
+        return (xt + Wm @ alpha) * s
+
+
+def _filtered_least_squares(
+    V: np.ndarray, b: np.ndarray, eps: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """``argmin |V alpha - b|`` over the columns of ``V`` that pass the QR filter.
+
+    Columns are taken in order (newest first); a column whose part orthogonal to
+    the kept ones is below ``eps`` times its norm is dropped (modified
+    Gram-Schmidt, one pass per column; the number of columns is small).
+
+    Returns
+    -------
+    alpha, keep
+        Coefficients for the kept columns and their indices into ``V``.
+    """
+    n, m = V.shape
+    Q = np.zeros((n, m))
+    R = np.zeros((m, m))
+    keep: list[int] = []
+    for j in range(m):
+        v = V[:, j].copy()
+        nv = np.linalg.norm(v)
+        if nv == 0.0:
+            continue
+        kq = len(keep)
+        for _ in range(2):  # re-orthogonalize once for stability
+            c = Q[:, :kq].T @ v
+            v -= Q[:, :kq] @ c
+            R[:kq, kq] += c
+        rn = np.linalg.norm(v)
+        if rn < eps * nv:
+            R[:kq, kq] = 0.0
+            continue
+        Q[:, kq] = v / rn
+        R[kq, kq] = rn
+        keep.append(j)
+    k = len(keep)
+    if k == 0:
+        return np.zeros(0), np.zeros(0, dtype=int)
+    from scipy.linalg import solve_triangular
+
+    alpha = solve_triangular(R[:k, :k], Q[:, :k].T @ b)
+    return alpha, np.asarray(keep, dtype=int)
+
+
+def make_acceleration(
+    kind: str, omega: float = 0.5, reuse: int = 0, filter_eps: float = 1e-10
+) -> Acceleration:
+    """Build the acceleration ``kind``: ``none``, ``constant``, ``aitken`` or ``iqn_ils``."""
+    if kind == "none":
+        return NoAcceleration()
+    if kind == "constant":
+        return ConstantRelaxation(omega)
+    if kind == "aitken":
+        return AitkenRelaxation(omega)
+    if kind == "iqn_ils":
+        return IQNILS(omega, reuse=reuse, filter_eps=filter_eps)
+    raise ValueError(f"acceleration={kind!r} is not one of none, constant, aitken, iqn_ils")

@@ -1,0 +1,388 @@
+"""Participants of the co-simulation behind one small protocol.
+
+A participant is anything with
+
+- ``name`` (str), ``inputs`` and ``outputs`` (tuples of exchanged field names),
+  ``bounds`` (field -> (lower, upper) admissible range of an output);
+- ``set_inputs(values: dict[str, ndarray])``;
+- ``do_step(t, H)``: advance from ``t`` to ``t + H`` with the inputs set;
+  raises :class:`StepDiscarded` when the unit refuses the step;
+- ``get_outputs() -> dict[str, ndarray]`` (exchanged fields, and optionally
+  other nodal fields such as ``u``);
+- ``save_state() -> object`` and ``restore_state(state)`` (roll back to the
+  saved point: by FMU state for FMUs, by copies for in-process units);
+- ``terminate()``.
+
+The master talks only to this protocol, so an FMU, an in-process solver and a
+test fake are interchangeable. This module has the in-process participants
+for :class:`mechanics.solver.MechanicsSolver` and :func:`biology.step`, and the
+FMU participant (fmpy).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable, Mapping
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+class CouplingError(RuntimeError):
+    """Base class of run-time failures of the coupled run."""
+
+    def __init__(self, message: str, result: Any = None) -> None:
+        super().__init__(message)
+        #: the partial :class:`orchestrator.coupling.CouplingResult`, when available
+        self.result = result
+
+
+class StepDiscarded(CouplingError):
+    """A participant refused a step (FMI ``fmi2Discard``, or a solver failure)."""
+
+
+class StepFailedError(CouplingError):
+    """A step was discarded down to the minimum macro step."""
+
+
+class ConvergenceError(CouplingError):
+    """Coupling iterations reached the maximum without convergence (policy ``error``)."""
+
+
+class DivergenceError(CouplingError):
+    """The coupling iterations diverge (residual non-finite or growing)."""
+
+
+class FMUCallError(CouplingError):
+    """An FMI call returned an error status; names the call and the FMU."""
+
+
+class ParticipantConfigError(ValueError):
+    """A participant was set up with a bad parameter (names it)."""
+
+
+@runtime_checkable
+class Participant(Protocol):
+    """The protocol the master uses (see the module docstring)."""
+
+    name: str
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    bounds: dict[str, tuple[float, float]]
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None: ...  # noqa: D102
+
+    def do_step(self, t: float, H: float) -> None: ...  # noqa: D102
+
+    def get_outputs(self) -> dict[str, np.ndarray]: ...  # noqa: D102
+
+    def save_state(self) -> Any: ...  # noqa: D102
+
+    def restore_state(self, state: Any) -> None: ...  # noqa: D102
+
+    def terminate(self) -> None: ...  # noqa: D102
+
+
+def _vec(values: Mapping[str, np.ndarray], name: str, n: int, who: str) -> np.ndarray:
+    if name not in values:
+        raise ParticipantConfigError(f"{who}: input {name!r} missing (got {sorted(values)})")
+    v = np.asarray(values[name], dtype=float)
+    if v.shape != (n,):
+        raise ParticipantConfigError(f"{who}: input {name!r} has shape {v.shape}, expected ({n},)")
+    return v
+
+
+class MechanicsParticipant:
+    """In-process mechanics: input ``rho`` (N,), outputs ``psi`` (N,) and ``u``.
+
+    Parameters
+    ----------
+    solver
+        A :class:`mechanics.solver.MechanicsSolver` (or anything with the same
+        ``solve``, ``psi_nodal`` and ``n_coupling``).
+    load
+        ``load(t) -> (force_N, angle_deg)``; the step to ``t + H`` is solved
+        with ``load(t + H)`` (backward Euler in the load).
+    rho0
+        Initial density (N,), also the density of the initial state.
+    """
+
+    inputs = ("rho",)
+    outputs = ("psi",)
+
+    def __init__(
+        self,
+        solver: Any,
+        load: Callable[[float], tuple[float, float]],
+        rho0: np.ndarray,
+        name: str = "mechanics",
+    ) -> None:
+        self.name = name
+        self.solver = solver
+        self.load = load
+        self.n = int(solver.n_coupling)
+        self.rho = np.array(rho0, dtype=float)
+        self.u = np.zeros(int(solver.n_dofs))
+        self.psi = np.asarray(solver.psi_nodal(self.u), dtype=float)
+        self.bounds = {"psi": (0.0, np.inf)}
+        self.last_newton: Any = None
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        self.rho = _vec(values, "rho", self.n, self.name).copy()
+
+    def do_step(self, t: float, H: float) -> None:  # noqa: D102
+        force, angle = self.load(t + H)
+        try:
+            sol = self.solver.solve(self.rho, force, angle_deg=angle, u0=self.u)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            raise StepDiscarded(f"{self.name}: solve at t={t + H:g} failed: {exc}") from exc
+        self.last_newton = sol.newton
+        if not sol.newton.converged or not np.all(np.isfinite(sol.u)):
+            raise StepDiscarded(
+                f"{self.name}: Newton did not converge at t={t + H:g}: {sol.newton.message}"
+            )
+        self.u = np.asarray(sol.u, dtype=float)
+        self.psi = np.asarray(self.solver.psi_nodal(self.u), dtype=float)
+
+    def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
+        return {"psi": self.psi.copy(), "u": self.u.copy()}
+
+    def save_state(self) -> Any:  # noqa: D102
+        return (self.rho.copy(), self.u.copy(), self.psi.copy())
+
+    def restore_state(self, state: Any) -> None:  # noqa: D102
+        self.rho, self.u, self.psi = (a.copy() for a in state)
+
+    def terminate(self) -> None:  # noqa: D102
+        pass
+
+
+class BiologyParticipant:
+    """In-process biology: input ``psi`` (N,), output ``rho`` (N,).
+
+    Parameters
+    ----------
+    params
+        :class:`biology.params.BiologyParams`.
+    rho0
+        Initial density (N,).
+    step
+        The integrator ``step(rho_k, psi, H, params) -> obj with .rho``;
+        defaults to :func:`biology.step`.
+    """
+
+    inputs = ("psi",)
+    outputs = ("rho",)
+
+    def __init__(
+        self,
+        params: Any,
+        rho0: np.ndarray,
+        step: Callable[..., Any] | None = None,
+        name: str = "biology",
+    ) -> None:
+        if step is None:
+            import biology
+
+            step = biology.step
+        self.name = name
+        self.params = params
+        self._step = step
+        self.rho_k = np.array(rho0, dtype=float)  # state at the start of the step
+        self.rho = self.rho_k.copy()  # output
+        self.n = self.rho.size
+        self.psi = np.zeros(self.n)
+        lo = float(getattr(params, "rho_min", 0.0))
+        hi = float(getattr(params, "rho_max", np.inf))
+        self.bounds = {"rho": (lo, hi)}
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        self.psi = _vec(values, "psi", self.n, self.name).copy()
+
+    def do_step(self, t: float, H: float) -> None:  # noqa: D102
+        try:
+            res = self._step(self.rho_k, self.psi, H, self.params)
+        except (ArithmeticError, ValueError) as exc:
+            raise StepDiscarded(f"{self.name}: step at t={t:g}, H={H:g} failed: {exc}") from exc
+        rho = np.asarray(res.rho, dtype=float)
+        if not np.all(np.isfinite(rho)) or not getattr(res, "converged", True):
+            raise StepDiscarded(f"{self.name}: local update failed at t={t + H:g}")
+        self.rho = rho
+        self.rho_k = rho.copy()
+
+    def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
+        return {"rho": self.rho.copy()}
+
+    def save_state(self) -> Any:  # noqa: D102
+        return (self.rho_k.copy(), self.rho.copy(), self.psi.copy())
+
+    def restore_state(self, state: Any) -> None:  # noqa: D102
+        self.rho_k, self.rho, self.psi = (a.copy() for a in state)
+
+    def terminate(self) -> None:  # noqa: D102
+        pass
+
+
+_INDEXED = re.compile(r"^(?P<base>[A-Za-z_][\w.]*)\[(?P<i>\d+)\]$")
+
+
+def indexed_value_references(model_description: Any) -> dict[str, np.ndarray]:
+    """Arrays of value references of the indexed variables ``name[i]`` of an FMU.
+
+    Returns
+    -------
+    dict
+        base name -> value references ordered by index (0..n-1; an index gap is
+        an error).
+    """
+    found: dict[str, dict[int, int]] = {}
+    for v in model_description.modelVariables:
+        m = _INDEXED.match(v.name)
+        if m:
+            found.setdefault(m["base"], {})[int(m["i"])] = int(v.valueReference)
+    out = {}
+    for base, d in found.items():
+        n = len(d)
+        if sorted(d) != list(range(n)):
+            raise ParticipantConfigError(f"FMU variables {base}[i] are not indexed 0..{n - 1}")
+        out[base] = np.array([d[i] for i in range(n)], dtype=np.uint32)
+    return out
+
+
+class FMUParticipant:
+    """An FMI 2.0 co-simulation FMU through fmpy.
+
+    Parameters
+    ----------
+    path
+        The ``.fmu`` file.
+    inputs, outputs
+        Exchanged field name -> base name of the FMU's indexed variables
+        (``{"rho": "rho"}`` means variables ``rho[0]``..``rho[N-1]``).
+    parameters
+        Start values (name -> float, int, bool or str) set before
+        initialization.
+    bounds
+        Admissible range of each output field.
+    extra_outputs
+        Other indexed outputs to read in :meth:`get_outputs` (field -> base).
+    name
+        Instance name, used in messages.
+    t0
+        Start time of the experiment.
+    """
+
+    def __init__(
+        self,
+        path: str,
+        *,
+        inputs: Mapping[str, str],
+        outputs: Mapping[str, str],
+        parameters: Mapping[str, Any] | None = None,
+        bounds: Mapping[str, tuple[float, float]] | None = None,
+        extra_outputs: Mapping[str, str] | None = None,
+        name: str | None = None,
+        t0: float = 0.0,
+    ) -> None:
+        import fmpy
+        from fmpy.fmi2 import FMU2Slave
+
+        self.path = str(path)
+        self.md = fmpy.read_model_description(self.path)
+        self.name = name or self.md.modelName
+        self.inputs = tuple(inputs)
+        self.outputs = tuple(outputs)
+        self.bounds = dict(bounds or {})
+        vrs = indexed_value_references(self.md)
+        self._in_vr = {f: self._lookup(vrs, b) for f, b in inputs.items()}
+        self._out_vr = {f: self._lookup(vrs, b) for f, b in outputs.items()}
+        self._extra_vr = {f: self._lookup(vrs, b) for f, b in (extra_outputs or {}).items()}
+        self._unzipdir = fmpy.extract(self.path)
+        cs = self.md.coSimulation
+        if cs is None:
+            raise ParticipantConfigError(f"{self.path}: not a co-simulation FMU")
+        self.can_save_state = bool(getattr(cs, "canGetAndSetFMUstate", False))
+        self.fmu = FMU2Slave(
+            guid=self.md.guid,
+            unzipDirectory=self._unzipdir,
+            modelIdentifier=cs.modelIdentifier,
+            instanceName=self.name,
+        )
+        self._call("instantiate")
+        self._call("setupExperiment", startTime=t0)
+        self._set_parameters(parameters or {})
+        self._call("enterInitializationMode")
+        self._call("exitInitializationMode")
+        self._states: list[Any] = []
+
+    def _lookup(self, vrs: dict[str, np.ndarray], base: str) -> np.ndarray:
+        if base not in vrs:
+            raise ParticipantConfigError(
+                f"FMU {self.path}: no indexed variables {base}[i] (have {sorted(vrs)})"
+            )
+        return vrs[base]
+
+    def _call(self, fname: str, *args: Any, **kwargs: Any) -> Any:
+        from fmpy.fmi1 import FMICallException
+
+        try:
+            return getattr(self.fmu, fname)(*args, **kwargs)
+        except FMICallException as exc:
+            if fname == "doStep" and exc.status == 2:
+                raise StepDiscarded(f"FMU {self.name}: doStep discarded ({exc})") from exc
+            raise FMUCallError(f"FMU {self.name}: {fname} failed: {exc}") from exc
+
+    def _set_parameters(self, parameters: Mapping[str, Any]) -> None:
+        byname = {v.name: v for v in self.md.modelVariables}
+        for key, value in parameters.items():
+            if key not in byname:
+                raise ParticipantConfigError(f"FMU {self.name}: no variable {key!r}")
+            v = byname[key]
+            vr = [v.valueReference]
+            if v.type == "Real":
+                self._call("setReal", vr, [float(value)])
+            elif v.type in ("Integer", "Enumeration"):
+                self._call("setInteger", vr, [int(value)])
+            elif v.type == "Boolean":
+                self._call("setBoolean", vr, [bool(value)])
+            else:
+                self._call("setString", vr, [str(value)])
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        for f, vr in self._in_vr.items():
+            self._call("setReal", vr, _vec(values, f, vr.size, self.name))
+
+    def do_step(self, t: float, H: float) -> None:  # noqa: D102
+        self._call("doStep", currentCommunicationPoint=t, communicationStepSize=H)
+
+    def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
+        out = {}
+        for f, vr in {**self._out_vr, **self._extra_vr}.items():
+            out[f] = np.asarray(self._call("getReal", vr), dtype=float)
+        return out
+
+    def save_state(self) -> Any:  # noqa: D102
+        if not self.can_save_state:
+            raise ParticipantConfigError(
+                f"FMU {self.name} cannot get and set its state (canGetAndSetFMUstate=false); "
+                "iterative coupling and step retries need it"
+            )
+        state = self._call("getFMUstate")
+        self._states.append(state)
+        if len(self._states) > 2:  # keep the memory bounded
+            old = self._states.pop(0)
+            self._call("freeFMUstate", old)
+        return state
+
+    def restore_state(self, state: Any) -> None:  # noqa: D102
+        self._call("setFMUstate", state)
+
+    def terminate(self) -> None:  # noqa: D102
+        import contextlib
+
+        with contextlib.suppress(Exception):
+            for s in self._states:
+                self.fmu.freeFMUstate(s)
+        self._states = []
+        self._call("terminate")
+        self.fmu.freeInstance()
