@@ -1,0 +1,202 @@
+"""Read and write tagged triangle meshes (gmsh ``.msh``) through meshio.
+
+Physical groups carry the tags (names as in :mod:`mechanics.mesh`):
+
+- 2D groups named ``zone...`` are zones (they overlap the region groups);
+  every other 2D group is a material region;
+- 1D groups are boundaries (``load``, ``fixed``, ...).
+
+Both gmsh 4.1 (meshio ``cell_sets``, which keep several physical groups per
+entity) and 2.2 files (``gmsh:physical`` with one element copy per group) are
+read. Quadratic triangles (``triangle6``) and lines (``line3``) are reduced to
+their corner nodes: the geometry is linear, the displacement P2 on it.
+Triangles are oriented counter-clockwise.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import skfem
+
+from .errors import MeshFileError
+from .mesh import TaggedMesh, facets_of_vertex_pairs
+
+_TRI = {"triangle": 3, "triangle6": 3}
+_LINE = {"line": 2, "line3": 2}
+#: Known tag names (MODEL.md, INTERFACES.md).
+EXPECTED_REGIONS = ("cortical", "spongy", "bone", "stem", "head")
+EXPECTED_BOUNDARIES = ("load", "fixed")
+
+
+def _groups(m) -> dict[str, list[tuple[int, np.ndarray]]]:
+    """Group name -> list of (cell block index, cell indices in that block)."""
+    out: dict[str, list[tuple[int, np.ndarray]]] = {}
+    sets = {k: v for k, v in (m.cell_sets or {}).items() if not k.startswith("gmsh:")}
+    if sets:
+        for name, per_block in sets.items():
+            for bi, idx in enumerate(per_block):
+                if idx is not None and len(idx):
+                    out.setdefault(name, []).append((bi, np.asarray(idx, dtype=np.int64)))
+        return out
+    phys = m.cell_data.get("gmsh:physical")
+    if phys is None:
+        raise MeshFileError("mesh file has no gmsh physical groups (no 'gmsh:physical' data)")
+    by_tag = {(int(v[1]), int(v[0])): k for k, v in (m.field_data or {}).items()}
+    for bi, block in enumerate(m.cells):
+        dim = 2 if block.type in _TRI else 1 if block.type in _LINE else None
+        if dim is None:
+            continue
+        tags = np.asarray(phys[bi], dtype=np.int64)
+        for tag in np.unique(tags):
+            name = by_tag.get((dim, int(tag)), f"physical_{dim}d_{int(tag)}")
+            out.setdefault(name, []).append((bi, np.flatnonzero(tags == tag)))
+    return out
+
+
+def read_mesh(
+    path: str | Path,
+    *,
+    required_regions: tuple[str, ...] = (),
+    required_boundaries: tuple[str, ...] = EXPECTED_BOUNDARIES,
+    required_zones: tuple[str, ...] = (),
+) -> TaggedMesh:
+    """Read a gmsh ``.msh`` file with physical groups into a :class:`TaggedMesh`.
+
+    Parameters
+    ----------
+    path
+        The ``.msh`` file (gmsh 2.2 or 4.1, ASCII or binary).
+    required_regions, required_boundaries, required_zones
+        Group names that must exist and be non-empty.
+
+    Raises
+    ------
+    MeshFileError
+        Unreadable file, no triangles, no physical groups, missing required group
+        (the message lists the groups found and expected), non-planar points, or
+        triangles without a region.
+    """
+    import meshio
+
+    path = Path(path)
+    if not path.is_file():
+        raise MeshFileError(f"mesh file {str(path)!r} does not exist")
+    try:
+        m = meshio.read(path)
+    except Exception as exc:  # meshio raises many types
+        raise MeshFileError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
+    tri_blocks = [i for i, c in enumerate(m.cells) if c.type in _TRI]
+    if not tri_blocks:
+        raise MeshFileError(
+            f"mesh file {str(path)!r} has no triangles (cell types: "
+            f"{sorted({c.type for c in m.cells})})"
+        )
+    groups = _groups(m)
+    dim_of = {name: (2 if m.cells[g[0][0]].type in _TRI else 1) for name, g in groups.items()}
+    found2 = sorted(n for n, d in dim_of.items() if d == 2)
+    found1 = sorted(n for n, d in dim_of.items() if d == 1)
+
+    def missing_error(kind: str, names: list[str]) -> MeshFileError:
+        return MeshFileError(
+            f"mesh file {str(path)!r}: missing {kind} group(s) {names}; found 2D groups "
+            f"{found2} and 1D groups {found1}; expected regions from "
+            f"{list(EXPECTED_REGIONS)}, boundaries {list(EXPECTED_BOUNDARIES)}, zones zone1..zone4"
+        )
+
+    for kind, req, found in (
+        ("region", required_regions, found2),
+        ("boundary", required_boundaries, found1),
+        ("zone", required_zones, found2),
+    ):
+        miss = [r for r in req if r not in found]
+        if miss:
+            raise missing_error(kind, miss)
+
+    pts = np.asarray(m.points, dtype=float)
+    if pts.shape[1] == 3 and np.ptp(pts[:, 2]) > 1e-9 * max(np.ptp(pts[:, :2]), 1.0):
+        raise MeshFileError(f"mesh file {str(path)!r} is not planar (z varies)")
+    corners = {bi: np.asarray(m.cells[bi].data[:, :3], dtype=np.int64) for bi in tri_blocks}
+    all_tri = np.concatenate([corners[bi] for bi in tri_blocks])
+    n_pts = pts.shape[0]
+
+    def keys(tri: np.ndarray) -> np.ndarray:
+        s = np.sort(tri, axis=1)
+        return (s[:, 0] * n_pts + s[:, 1]) * n_pts + s[:, 2]
+
+    ukeys, first = np.unique(keys(all_tri), return_index=True)
+    t_orig = all_tri[first].T  # (3, n_el), original point numbering
+    used = np.unique(t_orig)
+    remap = np.full(n_pts, -1, dtype=np.int64)
+    remap[used] = np.arange(used.size)
+    p = pts[used, :2].T.copy()
+    t = remap[t_orig]
+    a = p[:, t[1]] - p[:, t[0]]
+    b = p[:, t[2]] - p[:, t[0]]
+    cw = (a[0] * b[1] - a[1] * b[0]) < 0
+    t[1, cw], t[2, cw] = t[2, cw].copy(), t[1, cw].copy()
+    mesh = skfem.MeshTri(p, t)
+
+    regions: dict[str, np.ndarray] = {}
+    zones: dict[str, np.ndarray] = {}
+    boundaries: dict[str, np.ndarray] = {}
+    for name, parts in groups.items():
+        if dim_of[name] == 2:
+            tri = np.concatenate([corners[bi][idx] for bi, idx in parts])
+            el = np.unique(np.searchsorted(ukeys, keys(tri)))
+            (zones if name.startswith("zone") else regions)[name] = el.astype(np.int64)
+        else:
+            seg = np.concatenate([np.asarray(m.cells[bi].data[idx, :2]) for bi, idx in parts])
+            seg = remap[seg.T]
+            if np.any(seg < 0):
+                raise MeshFileError(f"boundary group {name!r} has nodes outside the triangles")
+            try:
+                boundaries[name] = facets_of_vertex_pairs(mesh, seg).astype(np.int64)
+            except ValueError as exc:
+                raise MeshFileError(f"boundary group {name!r}: {exc}") from exc
+    if not regions:
+        raise missing_error("region", ["<any material region>"])
+    tm = TaggedMesh(mesh=mesh, regions=regions, boundaries=boundaries, zones=zones)
+    try:
+        tm.validate(
+            required_regions=required_regions,
+            required_boundaries=required_boundaries,
+            required_zones=required_zones,
+        )
+    except ValueError as exc:
+        raise MeshFileError(f"mesh file {str(path)!r}: {exc}") from exc
+    return tm
+
+
+def write_mesh(tmesh: TaggedMesh, path: str | Path) -> None:
+    """Write a :class:`TaggedMesh` as a gmsh 2.2 ASCII ``.msh`` with physical groups.
+
+    Regions and zones become 2D physical groups (zone elements are written once
+    more per zone, as gmsh does for overlapping groups), boundaries 1D groups.
+    :func:`read_mesh` reads the file back to the same tags.
+    """
+    import meshio
+
+    mesh = tmesh.mesh
+    pts = np.column_stack([mesh.p.T, np.zeros(mesh.p.shape[1])])
+    cells, phys, field_data = [], [], {}
+    tag = 0
+    for name, fac in tmesh.boundaries.items():
+        tag += 1
+        field_data[name] = np.array([tag, 1])
+        cells.append(("line", mesh.facets[:, np.asarray(fac, dtype=np.int64)].T))
+        phys.append(np.full(len(fac), tag))
+    for group in (tmesh.regions, tmesh.zones):
+        for name, el in group.items():
+            tag += 1
+            field_data[name] = np.array([tag, 2])
+            cells.append(("triangle", mesh.t[:, np.asarray(el, dtype=np.int64)].T))
+            phys.append(np.full(len(el), tag))
+    out = meshio.Mesh(
+        pts,
+        cells,
+        cell_data={"gmsh:physical": phys, "gmsh:geometrical": [p.copy() for p in phys]},
+        field_data=field_data,
+    )
+    meshio.write(Path(path), out, file_format="gmsh22", binary=False)
