@@ -175,3 +175,129 @@ def build_slave_fmu(
                 zout.writestr(name, data)
             zout.write(shim, arcname=inner_so)
         return final
+
+
+# ---------------------------------------------------------------------- model FMUs
+def save_tagged_mesh(tmesh, path: Path | None = None) -> bytes:
+    """Serialize the mesh as ``.npz`` bytes (``p``, ``t``, ``regions:<name>``, ...).
+
+    Facet indices of ``boundaries`` stay valid because scikit-fem derives the facets
+    deterministically from ``t``.
+    """
+    import io
+
+    import numpy as np
+
+    arrays = {"p": np.asarray(tmesh.mesh.p), "t": np.asarray(tmesh.mesh.t)}
+    for kind in ("regions", "boundaries", "zones"):
+        for name, idx in getattr(tmesh, kind).items():
+            arrays[f"{kind}:{name}"] = np.asarray(idx, dtype=np.int64)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    if path is not None:
+        Path(path).write_bytes(data)
+    return data
+
+
+def coupling_data(solver) -> bytes:
+    """``coupling.npz`` bytes: coupling nodes, their coordinates, zone names and weights."""
+    import io
+
+    import numpy as np
+
+    zones = [z for z in sorted(solver.zone_node_weights)]
+    arrays = {
+        "nodes": np.asarray(solver.coupling_nodes, dtype=np.int64),
+        "xy": np.asarray(solver.mesh.p[:, solver.coupling_nodes]),
+        "zone_names": np.array(zones, dtype=str),
+    }
+    for z in zones:
+        arrays[f"w_{z}"] = np.asarray(solver.zone_node_weights[z], dtype=float)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    return buf.getvalue()
+
+
+def build_model_fmus(
+    tmesh,
+    mechanics_config,
+    biology_params,
+    out_dir: Path,
+    *,
+    scenario_toml: str | None = None,
+    libpython: str | None = None,
+) -> dict[str, Path]:
+    """Build ``Mechanics.fmu`` and ``Biology.fmu`` for one mesh and configuration.
+
+    Parameters
+    ----------
+    tmesh
+        :class:`mechanics.mesh.TaggedMesh` of the model.
+    mechanics_config, biology_params
+        :class:`mechanics.config.MechanicsConfig`, :class:`biology.BiologyParams`; their
+        numeric fields become the FMUs' parameters (start values).
+    out_dir
+        Output directory.
+    scenario_toml
+        The scenario text, stored as ``resources/model/scenario.toml`` for provenance.
+
+    Returns
+    -------
+    dict
+        ``{"Mechanics": path, "Biology": path}``.
+    """
+    from fmus import config_bridge
+    from mechanics.solver import MechanicsSolver
+
+    solver = MechanicsSolver(tmesh, mechanics_config)  # validates mesh and configuration
+    common = {
+        "coupling.npz": coupling_data(solver),
+        "fmu_config.json": config_bridge.dumps(mechanics=mechanics_config, biology=biology_params),
+    }
+    if scenario_toml is not None:
+        common["scenario.toml"] = scenario_toml
+    here = Path(__file__).parent
+    mech = build_slave_fmu(
+        here / "mechanics_fmu.py",
+        out_dir,
+        packages=["mechanics", "fmus"],
+        model_files={**common, "mesh.npz": save_tagged_mesh(tmesh)},
+        libpython=libpython,
+    )
+    bio = build_slave_fmu(
+        here / "biology_fmu.py",
+        out_dir,
+        packages=["biology", "fmus"],
+        model_files=common,
+        libpython=libpython,
+    )
+    return {"Mechanics": mech, "Biology": bio}
+
+
+def build_fmus(
+    scenario: str | Path | None,
+    out_dir: Path,
+    overrides: Mapping[str, object] | None = None,
+    *,
+    libpython: str | None = None,
+) -> dict[str, Path]:
+    """Build both FMUs for a scenario (file or name; None: the default scenario).
+
+    The geometry, mechanics and biology sections of the scenario define the model;
+    the scenario text is stored in both FMUs.
+    """
+    from orchestrator.scenario import load_scenario, scenario_to_toml
+
+    from mechanics.geometry import load_geometry
+
+    sc = load_scenario(scenario, overrides or {})
+    tmesh = load_geometry(sc.geometry)
+    return build_model_fmus(
+        tmesh,
+        sc.mechanics,
+        sc.biology,
+        out_dir,
+        scenario_toml=scenario_to_toml(sc),
+        libpython=libpython,
+    )

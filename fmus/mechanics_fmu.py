@@ -1,0 +1,240 @@
+"""Mechanics.fmu: quasi-static finite-strain femur (``mechanics.MechanicsSolver``) as a slave.
+
+Variables (N coupling nodes, order of ``resources/model/coupling.npz``):
+
+- inputs ``rho[1..N]`` (kg/m3, nodal density, finite and > 0), ``load`` (N, total
+  force on the head), ``load_angle`` (deg from +x; -90 is -y);
+- outputs ``psi[1..N]`` (MPa, nodal psi_neo, lumped P1 projection), per zone
+  ``<zone>.von_mises`` (MPa), ``<zone>.strain`` (1, equivalent Green-Lagrange strain),
+  ``<zone>.psi`` (MPa) (area averages), ``head_displacement.x`` / ``.y`` (mm, mean over
+  the load boundary), ``max_von_mises`` (MPa), ``newton_iterations`` (1);
+- parameters: every numeric field of :class:`mechanics.config.MechanicsConfig`
+  (``materials.<region>.lam`` ..., ``thickness``, ``newton.rtol`` ...; Integers
+  ``newton.max_iter``, ``newton.max_substeps``, ``intorder``).
+
+``doStep(t, H)`` solves equilibrium for the inputs held (their values at t + H),
+starting Newton from the previous displacement. Newton failure: fmi2Discard, state
+unchanged.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from fmus import config_bridge
+from fmus.base import FmuError, VectorSlave
+
+
+def load_tagged_mesh(path: Path):
+    """Read the mesh container written by :func:`fmus.build.save_tagged_mesh`."""
+    import skfem
+
+    from mechanics.mesh import TaggedMesh
+
+    with np.load(path, allow_pickle=False) as z:
+        groups: dict[str, dict[str, np.ndarray]] = {"regions": {}, "boundaries": {}, "zones": {}}
+        for key in z.files:
+            kind, _, name = key.partition(":")
+            if kind in groups:
+                groups[kind][name] = np.array(z[key], dtype=np.int64)
+        mesh = skfem.MeshTri(np.array(z["p"]), np.array(z["t"]))
+    return TaggedMesh(mesh=mesh, **groups)
+
+
+class Mechanics(VectorSlave):
+    """Quasi-static equilibrium of the femur slice for the held density and load."""
+
+    description = "Finite-strain quasi-static femur mechanics (P2, density-weighted neo-Hookean)"
+    author = "bone-cosim"
+
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)
+        model = self.resources_dir / "model"
+        trees = config_bridge.loads((model / "fmu_config.json").read_text())
+        self._tree = trees["mechanics"]
+        with np.load(model / "coupling.npz", allow_pickle=False) as c:
+            self.n_nodes = int(c["nodes"].size)
+            self.zone_names = [str(z) for z in c["zone_names"]]
+        leaves = config_bridge.numeric_leaves(self._tree)
+        rho_start = next(
+            (v for k, v in leaves.items() if k.startswith("materials.") and k.endswith(".rho_ref")),
+            800.0,
+        )
+        n = self.n_nodes
+        self.add_real(
+            "rho",
+            size=n,
+            causality="input",
+            unit="kg/m3",
+            description="nodal apparent bone density",
+            start=float(rho_start),
+            positive=True,
+        )
+        self.add_real(
+            "load", causality="input", unit="N", description="total force on the head", start=0.0
+        )
+        self.add_real(
+            "load_angle",
+            causality="input",
+            unit="deg",
+            description="direction of the force, degrees from +x (-90 is -y)",
+            start=-90.0,
+        )
+        self.add_real(
+            "psi",
+            size=n,
+            causality="output",
+            unit="MPa",
+            description="nodal strain energy density psi_neo of the base material",
+        )
+        for z in self.zone_names:
+            self.add_real(
+                f"{z}.von_mises", causality="output", unit="MPa", description=f"{z} mean von Mises"
+            )
+            self.add_real(
+                f"{z}.strain",
+                causality="output",
+                unit="1",
+                description=f"{z} mean equivalent Green-Lagrange strain",
+            )
+            self.add_real(
+                f"{z}.psi", causality="output", unit="MPa", description=f"{z} mean psi_neo"
+            )
+        for c in ("x", "y"):
+            self.add_real(
+                f"head_displacement.{c}",
+                causality="output",
+                unit="mm",
+                description=f"mean {c} displacement of the loaded boundary",
+            )
+        self.add_real(
+            "max_von_mises", causality="output", unit="MPa", description="maximum von Mises stress"
+        )
+        self.add_real(
+            "newton_iterations",
+            causality="output",
+            unit="1",
+            description="Newton iterations of the last solve",
+        )
+        self._real_params = [k for k, v in leaves.items() if isinstance(v, float)]
+        self._int_params = [k for k, v in leaves.items() if isinstance(v, int)]
+        for k in self._real_params:
+            self.add_real(
+                k,
+                causality="parameter",
+                unit=_unit(k),
+                description=f"MechanicsConfig.{k}",
+                start=leaves[k],
+            )
+        for k in self._int_params:
+            self.add_integer(k, description=f"MechanicsConfig.{k}", start=leaves[k], minimum=1)
+        self.finalize_variables()
+        self.solver = None
+        self._solver_key = None
+        self._tmesh = None
+        self.u: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ numerics
+    def _parameter_values(self) -> dict:
+        values = {k: self.real(k) for k in self._real_params}
+        values.update({k: self.integer(k) for k in self._int_params})
+        return values
+
+    def _ensure_solver(self) -> None:
+        """(Re)build the solver when the parameters differ from the current one's."""
+        import mechanics.errors
+        from mechanics.solver import MechanicsSolver
+
+        values = self._parameter_values()
+        key = tuple(sorted(values.items()))
+        if self.solver is not None and key == self._solver_key:
+            return
+        try:
+            config = config_bridge.from_tree(config_bridge.replace_leaves(self._tree, values))
+        except mechanics.errors.MechanicsError as exc:
+            raise FmuError(f"invalid parameter: {exc}") from None
+        if self._tmesh is None:
+            self._tmesh = load_tagged_mesh(self.resources_dir / "model" / "mesh.npz")
+        solver = MechanicsSolver(self._tmesh, config)
+        if solver.n_coupling != self.n_nodes:
+            raise FmuError(
+                f"the mesh has {solver.n_coupling} coupling nodes, the FMU interface {self.n_nodes}"
+            )
+        self.solver, self._solver_key = solver, key
+
+    def _solve(self):
+        """Solve for the held inputs from the last displacement; (solution, error text)."""
+        import mechanics.errors
+
+        try:
+            sol = self.solver.solve(
+                self.array("rho").copy(),
+                self.real("load"),
+                self.real("load_angle"),
+                u0=None if self.u is None else self.u.copy(),
+            )
+        except mechanics.errors.MechanicsError as exc:
+            raise FmuError(str(exc)) from None
+        return sol
+
+    def _set_outputs(self, u: np.ndarray, iterations: int) -> None:
+        s = self.solver
+        out = s.outputs(u, self.array("rho").copy())
+        self.set_array("psi", out["psi_nodal"])
+        for z in self.zone_names:
+            self.set_array(f"{z}.von_mises", out["zone_von_mises"][z])
+            self.set_array(f"{z}.strain", out["zone_strain_eq"][z])
+            self.set_array(f"{z}.psi", out["zone_psi"][z])
+        self.set_array("head_displacement.x", out["load_displacement"][0])
+        self.set_array("head_displacement.y", out["load_displacement"][1])
+        self.set_array("max_von_mises", out["max_von_mises"])
+        self.set_array("newton_iterations", float(iterations))
+
+    def on_exit_initialization(self) -> None:
+        """Build the solver from the parameters and solve for the initial inputs."""
+        self._ensure_solver()
+        self.u = None
+        sol = self._solve()
+        if not sol.newton.converged:
+            raise FmuError(f"initial equilibrium failed: {sol.newton.message}")
+        self.u = np.array(sol.u, copy=True)
+        self._set_outputs(self.u, sol.newton.iterations)
+
+    def on_step(self, t: float, h: float) -> tuple[bool, str]:
+        """Solve at t + h with the held inputs; discard (state unchanged) on Newton failure."""
+        sol = self._solve()
+        if not sol.newton.converged:
+            return False, f"mechanics Newton failed: {sol.newton.message}"
+        self._set_outputs(sol.u, sol.newton.iterations)
+        self.u = np.array(sol.u, copy=True)
+        return True, ""
+
+    def extra_state(self) -> dict:
+        """Return the last displacement (empty before initialization)."""
+        return {"u": np.zeros(0) if self.u is None else self.u}
+
+    def restore_extra_state(self, state) -> None:
+        """Restore the displacement; rebuild the solver if the parameters differ."""
+        u = np.asarray(state["u"], dtype=float)
+        self.u = u.copy() if u.size else None
+        if self.mode in ("step", "terminated"):
+            self._ensure_solver()
+            if self.u is not None and self.u.shape != (self.solver.n_dofs,):
+                raise FmuError(
+                    f"state displacement has {self.u.size} dofs, the model {self.solver.n_dofs}"
+                )
+
+
+def _unit(path: str) -> str:
+    leaf = path.rsplit(".", 1)[-1]
+    if leaf in ("lam", "mu", "E"):
+        return "MPa"
+    if leaf == "thickness":
+        return "mm"
+    if leaf == "rho_ref":
+        return "kg/m3"
+    if leaf in ("atol", "inc_atol"):
+        return "N" if leaf == "atol" else "mm"
+    return "1"
