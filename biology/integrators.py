@@ -56,6 +56,7 @@ from biology.source import (
     as_nodal,
     check_inputs,
     check_step_size,
+    fast_power,
 )
 
 
@@ -112,7 +113,7 @@ def _scaled_g(
     x: np.ndarray, B: np.ndarray, K: np.ndarray, q: float, rho_ref: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """``G(x) = (x/rho*)^q (x - B) - K`` and ``G'(x)``; ``G = (x/rho*)^q g`` with ``q = m - n``."""
-    xq = np.power(x / rho_ref, q)
+    xq = fast_power(x / rho_ref, q)
     return xq * (x - B) - K, xq * (1.0 + q * (x - B) / x)
 
 
@@ -135,13 +136,9 @@ def _solve(
     q = p.m - p.n
     B = b - ht * p.c * p.psi_ref
     K = ht * p.c * psi
-    n = b.shape[0]
-    lo = np.full(n, p.rho_min)
-    hi = np.full(n, p.rho_max)
-    G_lo, _ = _scaled_g(lo, B, K, q, p.rho_ref)
-    G_hi, _ = _scaled_g(hi, B, K, q, p.rho_ref)
-    at_lower = G_lo >= 0.0
-    at_upper = (G_hi <= 0.0) & ~at_lower
+    # sign of G at the bounds (scalar powers): the variational inequality's active sets
+    at_lower = (p.rho_min / p.rho_ref) ** q * (p.rho_min - B) >= K
+    at_upper = ((p.rho_max / p.rho_ref) ** q * (p.rho_max - B) <= K) & ~at_lower
     if q == 1.0:  # x^2 - B x - K rho* = 0, positive root without cancellation
         disc = np.sqrt(B * B + 4.0 * K * p.rho_ref)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -164,8 +161,8 @@ def _solve(
         return x, at_lower, at_upper, 0, True
     # work arrays on the free nodes; shrink as nodes converge
     xf = x[idx]
-    a = lo[idx]
-    c = hi[idx]
+    a = np.full(idx.size, p.rho_min)
+    c = np.full(idx.size, p.rho_max)
     Bf = B[idx]
     Kf = K[idx]
     dx_old = c - a

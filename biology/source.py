@@ -83,9 +83,24 @@ def check_step_size(H: object) -> float:
     return h
 
 
+def fast_power(x: np.ndarray, e: float) -> np.ndarray:
+    """``x ** e`` with fast paths for the exponents of the default model (1, -1, 2, -2, 0.5)."""
+    if e == 1.0:
+        return x
+    if e == -1.0:
+        return 1.0 / x
+    if e == 2.0:
+        return x * x
+    if e == -2.0:
+        return 1.0 / (x * x)
+    if e == 0.5:
+        return np.sqrt(x)
+    return np.power(x, e)
+
+
 def _stimulus(rho: np.ndarray, psi: np.ndarray, p: BiologyParams) -> tuple[np.ndarray, np.ndarray]:
     """Return ``(x^(n-m), x^(n-m) psi)`` with ``x = rho/rho*``, unchecked."""
-    xa = np.power(rho / p.rho_ref, p.exponent)
+    xa = fast_power(rho / p.rho_ref, p.exponent)
     return xa, xa * psi
 
 
