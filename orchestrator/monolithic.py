@@ -54,12 +54,17 @@ class MonolithicConfig:
         ``"staggered"`` (one staggered pass) or ``"previous"`` (last state).
     line_search
         Backtracking on the scaled residual norm.
+    increment_tol
+        Also converged when the residual is within 1000 ``tol`` (round-off floor
+        of the mechanics residual) and the relative increments of ``u`` and
+        ``rho / rho_ref`` are below this.
     """
 
-    tol: float = 1e-11
+    tol: float = 1e-10
     max_iter: int = 30
     predictor: str = "staggered"
     line_search: bool = True
+    increment_tol: float = 1e-12
 
     def __post_init__(self) -> None:
         if not (self.tol > 0):
@@ -232,7 +237,10 @@ class MonolithicSolver:
                 s *= 0.5
             u, rho, Ru, rb = u_try, rho_try, Ru_t, rb_t
             norms.append(n_t)
-            converged = n_t < cfg.tol
+            # converged by residual, or by a round-off-sized increment near the tolerance
+            du = np.linalg.norm(s * dz[:nf]) / max(float(np.linalg.norm(u[self.free])), 1e-300)
+            dr = np.linalg.norm(s * dz[nf:]) / self.rho_ref
+            converged = n_t < cfg.tol or (n_t < 1e3 * cfg.tol and max(du, dr) < cfg.increment_tol)
         if not converged:
             raise MonolithicError(
                 f"monolithic Newton did not converge at t={t + H:g} (H={H:g}) in {it} "

@@ -1,0 +1,173 @@
+"""Staggered coupling of the real mechanics and biology on a bone rectangle.
+
+A 40 x 10 mm cantilever of homogeneous bone (left end fixed, force on the right
+end in -y), stepwise load like the growth example, density from 800 kg/m^3.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import biology
+from mechanics.config import MechanicsConfig, NewtonConfig
+from mechanics.shapes import rectangle
+from mechanics.solver import MechanicsSolver
+from orchestrator.convergence import ConvergenceMeasure
+from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
+from orchestrator.monolithic import (
+    MonolithicSolver,
+    jacobian_block_errors,
+    run_monolithic,
+)
+from orchestrator.participants import BiologyParticipant, MechanicsParticipant
+
+PARAMS = biology.BiologyParams(c=1e5)
+TIME = TimeConfig(t_end=1.0, dt=0.1, output_times=(0.5, 1.0))
+RHO_REF = 800.0
+
+
+def load(t: float) -> tuple[float, float]:
+    """100 N ramp on [0, 0.1], 200 N to t = 1, then 100 N more per unit time."""
+    t = float(t)
+    if t <= 0.1:
+        return 1000.0 * t, -90.0
+    return 100.0 * (1.0 + np.floor(t + 1e-9)), -90.0
+
+
+@pytest.fixture(scope="module")
+def solver():
+    tm = rectangle(
+        40.0,
+        10.0,
+        12,
+        3,
+        zones={"zone1": lambda c: c[0] < 10.0, "zone2": lambda c: c[0] > 30.0},
+    )
+    cfg = MechanicsConfig(newton=NewtonConfig(rtol=1e-10, atol=1e-12, inc_rtol=1e-9))
+    return MechanicsSolver(tm, cfg)
+
+
+def tight(tol=1e-10, **kw):
+    return CouplingConfig(
+        measures=(
+            ConvergenceMeasure(field="rho", kind="relative", tol=tol),
+            ConvergenceMeasure(field="psi", kind="relative", tol=tol),
+        ),
+        max_iterations=200,
+        **kw,
+    )
+
+
+def run(solver, cfg, time=TIME, reference=None):
+    rho0 = np.full(solver.n_coupling, RHO_REF)
+    M = MechanicsParticipant(solver, load, rho0)
+    B = BiologyParticipant(PARAMS, rho0)
+    return run_coupled(
+        M,
+        B,
+        time,
+        cfg,
+        rho0=rho0,
+        zone_weights=solver.zone_node_weights,
+        reference=reference,
+    )
+
+
+def mono(solver):
+    return MonolithicSolver(solver, PARAMS, load, np.full(solver.n_coupling, RHO_REF))
+
+
+def test_monolithic_jacobian_blocks_match_finite_differences(solver):
+    m = mono(solver)
+    m.advance(0.0, 0.1)
+    rng = np.random.default_rng(2)
+    rho = m.rho * (1 + 0.05 * rng.standard_normal(m.rho.size))
+    errs = jacobian_block_errors(m, m.u, rho, 0.1, 200.0, -90.0)
+    assert max(errs.values()) < 1e-5, errs
+
+
+def test_monolithic_newton_converges_quadratically(solver):
+    m = mono(solver)
+    m.advance(0.0, 0.1)
+    st = m.advance(0.1, 0.1)  # load jump 100 -> 200 N
+    r = np.array(st.residual_norms)
+    assert st.iterations >= 3, r
+    pairs = [(r[i], r[i + 1]) for i in range(r.size - 1) if 1e-9 < r[i + 1] and r[i] < 0.05]
+    assert pairs, r
+    for a, b in pairs:
+        assert b <= 10.0 * a**2, r
+
+
+@pytest.mark.parametrize(
+    "scheme, order",
+    [
+        ("gauss_seidel", "mechanics_first"),
+        ("gauss_seidel", "biology_first"),
+        ("jacobi", "mechanics_first"),
+    ],
+)
+def test_converged_staggered_equals_monolithic(solver, scheme, order):
+    res = run(
+        solver,
+        tight(scheme=scheme, order=order, acceleration="iqn_ils", reference="monolithic"),
+        reference=mono(solver),
+    )
+    assert len(res.steps) == TIME.n_steps
+    assert all(s.status == "converged" for s in res.steps)
+    d_rho = np.array([s.reference_diff["rho"] for s in res.steps])
+    d_u = np.array([s.reference_diff["u"] for s in res.steps])
+    assert np.all(d_rho < 1e-8), d_rho
+    assert np.all(d_u < 1e-8), d_u
+    # the density has really moved (the test is not trivially satisfied)
+    assert np.ptp(res.final["rho"]) > 100.0
+
+
+def test_loose_coupling_error_is_first_order_in_the_macro_step(solver):
+    T = 0.4
+    hs = [0.05, 0.025, 0.0125]
+    errs = []
+    for h in hs:
+        tc = TimeConfig(t_end=T, dt=h)
+        ref = run_monolithic(mono(solver), tc)
+        res = run(solver, CouplingConfig(mode="loose"), time=tc)
+        errs.append(np.max(np.abs(res.final["rho"] - ref.rho[-1])) / RHO_REF)
+    slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert abs(slope - 1.0) < 0.2, (slope, errs)
+
+
+@pytest.fixture(scope="module")
+def iterations(solver):
+    out = {}
+    for scheme, acc in [
+        ("gauss_seidel", "constant"),
+        ("gauss_seidel", "aitken"),
+        ("gauss_seidel", "iqn_ils"),
+        ("jacobi", "constant"),
+        ("jacobi", "iqn_ils"),
+    ]:
+        res = run(solver, tight(1e-8, scheme=scheme, acceleration=acc, omega=0.5))
+        out[(scheme, acc)] = res.mean_iterations
+    return out
+
+
+def test_aitken_and_iqn_need_fewer_iterations_than_constant_relaxation(iterations):
+    c = iterations[("gauss_seidel", "constant")]
+    assert iterations[("gauss_seidel", "aitken")] < c, iterations
+    assert iterations[("gauss_seidel", "iqn_ils")] < c, iterations
+    assert iterations[("jacobi", "iqn_ils")] < iterations[("jacobi", "constant")], iterations
+
+
+def test_gauss_seidel_needs_fewer_iterations_than_jacobi(iterations):
+    for acc in ("constant", "iqn_ils"):
+        assert iterations[("gauss_seidel", acc)] < iterations[("jacobi", acc)], iterations
+
+
+def test_zone_series_and_output_fields_are_recorded(solver):
+    res = run(solver, CouplingConfig(mode="loose"))
+    assert set(res.zone_series) == {"zone1.rho", "zone1.psi", "zone2.rho", "zone2.psi"}
+    assert all(len(v) == TIME.n_steps + 1 for v in res.zone_series.values())
+    # near the clamp the bending stimulus is high: density grows there
+    assert res.zone_series["zone1.rho"][-1] > res.zone_series["zone2.rho"][-1]
+    assert res.output_times == [0.5, 1.0]
+    assert res.fields["u"][1].shape == (solver.n_dofs,)
