@@ -1,0 +1,85 @@
+"""Regenerate the shipped femur meshes, their manifest and the overview PNG.
+
+Usage (needs gmsh and its system libraries libGLU, libGL, libX11)::
+
+    python mechanics/data/generate.py            # coarse and medium, hf and fp
+    python mechanics/data/generate.py --check    # regenerate in memory, compare
+
+Writes ``femur_<variant>_<size>.msh`` (gmsh 4.1 binary), ``meshes.json`` (gmsh version,
+element/vertex/P2-DOF counts, a SHA-256 of the tagged mesh) and ``femur_hf_fp.png``
+next to this file. Meshing is deterministic (one thread, fixed algorithm and seed), so
+with the same gmsh version the regenerated meshes are identical to the shipped ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+def summary(tmesh) -> dict:
+    """Return the counts and the checksum of a tagged mesh."""
+    from mechanics.femur import mesh_checksum
+
+    nv = int(tmesh.mesh.p.shape[1])
+    ne = int(tmesh.mesh.facets.shape[1])
+    return {
+        "triangles": int(tmesh.mesh.t.shape[1]),
+        "vertices": nv,
+        "edges": ne,
+        "p2_displacement_dofs": 2 * (nv + ne),
+        "regions": {k: len(v) for k, v in tmesh.regions.items()},
+        "zones": {k: len(v) for k, v in tmesh.zones.items()},
+        "boundaries": {k: len(v) for k, v in tmesh.boundaries.items()},
+        "sha256": mesh_checksum(tmesh),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Regenerate (or with --check compare) the shipped meshes."""
+    import gmsh
+
+    from mechanics import femur
+    from mechanics.geometry import SHIPPED_SIZES, VARIANTS
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="compare instead of writing")
+    ap.add_argument("--out", default=str(HERE), help="output directory")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    manifest = {"gmsh": gmsh.__version__, "meshes": {}}
+    tms = {}
+    for size in SHIPPED_SIZES:
+        for variant in VARIANTS:
+            name = f"femur_{variant}_{size}"
+            if args.check:
+                tm = femur.build_femur(variant, size)
+            else:
+                tm = femur.read_msh(femur.generate_msh(variant, size, out / f"{name}.msh"))
+            manifest["meshes"][name] = summary(tm)
+            tms[name] = tm
+    if args.check:
+        old = json.loads((HERE / "meshes.json").read_text())
+        bad = [
+            n for n, s in manifest["meshes"].items() if old["meshes"][n]["sha256"] != s["sha256"]
+        ]
+        print("differ:" if bad else "identical", *bad)
+        return 1 if bad else 0
+    (out / "meshes.json").write_text(json.dumps(manifest, indent=2) + "\n")
+    sys.path.insert(0, str(HERE.parents[1]))
+    from orchestrator.commands.geometry import plot_femurs
+
+    plot_femurs(
+        [tms["femur_hf_medium"], tms["femur_fp_medium"]],
+        ["healthy femur (HF), medium", "femur with prosthesis (FP), medium"],
+        out / "femur_hf_fp.png",
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
