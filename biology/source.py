@@ -13,6 +13,9 @@ import numpy as np
 
 from biology.params import BiologyInputError, BiologyParams
 
+#: psi_neo values in ``[-PSI_ROUNDOFF, 0)`` (MPa) are round-off of the mechanics, read as 0.
+PSI_ROUNDOFF = 1.0e-12
+
 
 def _first_bad(name: str, arr: np.ndarray, bad: np.ndarray, what: str) -> None:
     if bad.any():
@@ -62,9 +65,16 @@ def as_nodal(
 def check_inputs(
     rho: object, psi: object, *, rho_name: str = "rho"
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Validate a density (> 0, finite, 1-D) and a psi_neo (>= 0, finite, same shape)."""
+    """Validate a density (> 0, finite, 1-D) and a psi_neo (>= 0, finite, same shape).
+
+    Round-off negatives of psi_neo down to ``-PSI_ROUNDOFF`` (1e-12 MPa, about machine
+    epsilon times the cortical shear modulus) are read as 0; below that is an error.
+    """
     r = as_nodal(rho_name, rho, positive=True)
-    p = as_nodal("psi", psi, n=r.shape[0], nonnegative=True)
+    p = as_nodal("psi", psi, n=r.shape[0])
+    if np.any(p < 0.0):
+        _first_bad("psi", p, p < -PSI_ROUNDOFF, "is negative")
+        p = np.maximum(p, 0.0)
     return r, p
 
 

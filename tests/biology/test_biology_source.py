@@ -82,3 +82,12 @@ def test_source_functions_reject_bad_input(func):
         func(np.array([-1.0, 800.0, 800.0]), np.zeros(3), P)
     with pytest.raises(BiologyInputError, match=r"field\[0\] = nan is not finite"):
         zone_averages(np.array([np.nan]), {"zone1": np.ones(1)})
+
+
+def test_round_off_negative_psi_is_read_as_zero_but_larger_negatives_are_errors():
+    rho = np.full(2, 800.0)
+    np.testing.assert_array_equal(
+        mass_source(rho, np.array([-1e-13, 0.0]), P), mass_source(rho, np.zeros(2), P)
+    )
+    with pytest.raises(BiologyInputError, match=r"psi\[0\] = -1e-09 is negative"):
+        mass_source(rho, np.array([-1e-9, 0.0]), P)
