@@ -592,123 +592,20 @@ def generate_msh(
 def build_femur(variant: str, size: str, p: FemurParameters | None = None) -> TaggedMesh:
     """Generate the femur with gmsh and return it as a :class:`TaggedMesh`.
 
-    The mesh goes through a temporary ``.msh`` file and :func:`read_msh`, so a
-    generated mesh and a shipped one are numbered the same way.
+    The mesh goes through a temporary ``.msh`` file and
+    :func:`mechanics.io.read_mesh`, so a generated mesh and a shipped one are numbered
+    the same way.
     """
     import tempfile
 
+    from .io import read_mesh
+
     with tempfile.TemporaryDirectory() as tmp:
         path = generate_msh(variant, size, Path(tmp) / "femur.msh", p)
-        return read_msh(path)
+        return read_mesh(path)
 
 
-# --------------------------------------------------------------------------- reading
-
-
-EXPECTED_2D = ("cortical", "spongy", "bone", "stem", "head", "zone1", "zone2", "zone3", "zone4")
-
-
-def read_msh(path: str | Path) -> TaggedMesh:
-    """Read a tagged triangle mesh (any format meshio reads, e.g. gmsh ``.msh``).
-
-    Regions and zones are 2D physical groups (cell sets) named ``cortical``,
-    ``spongy``, ``bone``, ``stem``, ``head`` and ``zone1``..``zone4`` (zones may overlap
-    regions); boundaries are 1D groups ``load`` and ``fixed``. Vertices not used by a
-    triangle are dropped; the others keep the file order. Raises
-    :class:`mechanics.errors.MeshFileError` listing the groups found and expected.
-    """
-    import meshio
-    import skfem
-
-    from .errors import MeshFileError
-
-    path = Path(path)
-    if not path.exists():
-        raise MeshFileError(f"mesh file {str(path)!r} does not exist")
-    try:
-        m = meshio.read(path)
-    except Exception as exc:  # meshio raises many types
-        raise MeshFileError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
-    blocks = m.cells
-    tri_blocks = [i for i, b in enumerate(blocks) if b.type == "triangle"]
-    line_blocks = [i for i, b in enumerate(blocks) if b.type == "line"]
-    if not tri_blocks:
-        found = sorted({b.type for b in blocks})
-        raise MeshFileError(
-            f"{path}: no triangles (cell types found: {found}); expected 'triangle'"
-        )
-    offs = np.cumsum([0] + [len(blocks[i].data) for i in tri_blocks])
-    t = np.concatenate([blocks[i].data for i in tri_blocks]).astype(np.int64)
-    names = set(m.cell_sets)
-    found2 = sorted(n for n in names if any(len(m.cell_sets[n][i]) for i in tri_blocks))
-    found1 = sorted(n for n in names if any(len(m.cell_sets[n][i]) for i in line_blocks))
-
-    def tri_set(name: str) -> np.ndarray:
-        parts = [np.asarray(m.cell_sets[name][i], dtype=np.int64) + offs[k]
-                 for k, i in enumerate(tri_blocks)]  # fmt: skip
-        return np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.int64)
-
-    regions = {n: tri_set(n) for n in ("cortical", "spongy", "bone", "stem", "head")
-               if n in found2}  # fmt: skip
-    zones = {n: tri_set(n) for n in ("zone1", "zone2", "zone3", "zone4") if n in found2}
-    expect = (
-        "2D groups: regions cortical/spongy (or bone), optional stem, head; zones zone1..zone4;"
-        " 1D groups: load, fixed"
-    )
-    if not regions:
-        raise MeshFileError(
-            f"{path}: no material region found; 2D groups found {found2}, expected {expect}"
-        )
-    missing_b = [n for n in BOUNDARY_NAMES if n not in found1]
-    if missing_b:
-        raise MeshFileError(
-            f"{path}: boundary group(s) {missing_b} missing; 1D groups found {found1}, "
-            f"2D groups found {found2}; expected {expect}"
-        )
-    n_el = len(t)
-    count = np.zeros(n_el, dtype=np.int64)
-    for v in regions.values():
-        count[v] += 1
-    if np.any(count != 1):
-        bad = int(np.sum(count != 1))
-        raise MeshFileError(
-            f"{path}: {bad} triangles are in no or in several material regions "
-            f"(regions found {sorted(regions)})"
-        )
-    used, inv = np.unique(t, return_inverse=True)
-    t = inv.reshape(t.shape)
-    pts = np.asarray(m.points[used, :2], dtype=np.float64)
-    # counter-clockwise orientation
-    a = pts[t[:, 1]] - pts[t[:, 0]]
-    b = pts[t[:, 2]] - pts[t[:, 0]]
-    neg = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0] < 0
-    t[neg] = t[neg][:, [0, 2, 1]]
-    mesh = skfem.MeshTri(pts.T.copy(), t.T.copy())
-    remap = np.full(int(m.points.shape[0]), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
-    boundaries = {}
-    nv = len(pts)
-    fac = np.sort(mesh.facets, axis=0)
-    key = fac[0].astype(np.int64) * nv + fac[1]
-    order = np.argsort(key)
-    for name in BOUNDARY_NAMES:
-        edges = np.concatenate(
-            [
-                np.asarray(blocks[i].data)[np.asarray(m.cell_sets[name][i], dtype=np.int64)]
-                for i in line_blocks
-            ]  # fmt: skip
-        )
-        e = np.sort(remap[edges], axis=1)
-        if np.any(e < 0):
-            raise MeshFileError(f"{path}: boundary {name!r} has vertices not on any triangle")
-        k = e[:, 0] * nv + e[:, 1]
-        pos = np.searchsorted(key, k, sorter=order)
-        pos = np.minimum(pos, len(key) - 1)
-        fidx = order[pos]
-        if np.any(key[fidx] != k):
-            raise MeshFileError(f"{path}: boundary {name!r} has edges that are not mesh facets")
-        boundaries[name] = np.unique(fidx).astype(np.int64)
-    return TaggedMesh(mesh=mesh, regions=regions, boundaries=boundaries, zones=zones)
+# --------------------------------------------------------------------------- checksum
 
 
 def mesh_checksum(tmesh: TaggedMesh) -> str:

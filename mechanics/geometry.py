@@ -15,11 +15,9 @@ the anatomical shaft axis is x = 0.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Literal
-
-import numpy as np
 
 from .errors import MechanicsError
 from .mesh import TaggedMesh
@@ -224,32 +222,29 @@ def shipped_mesh_path(variant: str, size: str) -> Path:
 
 def homogenize(tmesh: TaggedMesh) -> TaggedMesh:
     """Relabel ``cortical`` and ``spongy`` as one region ``bone`` (same mesh and zones)."""
-    regions = dict(tmesh.regions)
-    parts = [regions.pop(name) for name in ("cortical", "spongy") if name in regions]
-    if not parts:
-        return tmesh
-    prev = regions.pop("bone", np.zeros(0, dtype=np.int64))
-    regions = {"bone": np.unique(np.concatenate([prev, *parts])).astype(np.int64), **regions}
-    return replace(tmesh, regions=regions)
+    return tmesh.relabel({"cortical": "bone", "spongy": "bone"})
 
 
 def load_geometry(cfg: GeometryConfig) -> TaggedMesh:
     """Return the tagged femur mesh described by ``cfg``.
 
-    Uses, in order: ``cfg.mesh_file`` (read with :func:`mechanics.femur.read_msh`
-    semantics via meshio); the shipped mesh ``mechanics/data/femur_<variant>_<size>.msh``
-    when ``cfg.femur`` has the default values; otherwise generates it with gmsh
-    (imported lazily; needs the system libraries libGLU, libGL, libX11).
-    ``cfg.homogeneous`` relabels cortical + spongy as ``bone``.
+    Uses, in order: ``cfg.mesh_file`` (read by :func:`mechanics.io.read_mesh`, which
+    lists the groups found and expected when a tag is missing); the shipped mesh
+    ``mechanics/data/femur_<variant>_<size>.msh`` when ``cfg.femur`` has the default
+    values; otherwise generates it with gmsh (imported lazily; needs the system
+    libraries libGLU, libGL, libX11). ``cfg.homogeneous`` relabels cortical + spongy
+    as ``bone``.
     """
-    from . import femur
+    from .io import read_mesh
 
     if cfg.mesh_file is not None:
-        tmesh = femur.read_msh(cfg.mesh_file)
+        tmesh = read_mesh(cfg.mesh_file, required_boundaries=("load", "fixed"))
     else:
         path = shipped_mesh_path(cfg.variant, cfg.size)
         if cfg.femur == FemurParameters() and path.exists():
-            tmesh = femur.read_msh(path)
+            tmesh = read_mesh(path, required_boundaries=("load", "fixed"))
         else:
+            from . import femur
+
             tmesh = femur.build_femur(cfg.variant, cfg.size, cfg.femur)
     return homogenize(tmesh) if cfg.homogeneous else tmesh

@@ -45,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from mechanics import femur
     from mechanics.geometry import SHIPPED_SIZES, VARIANTS
+    from mechanics.io import read_mesh
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="compare instead of writing")
@@ -59,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
             if args.check:
                 tm = femur.build_femur(variant, size)
             else:
-                tm = femur.read_msh(femur.generate_msh(variant, size, out / f"{name}.msh"))
+                tm = read_mesh(femur.generate_msh(variant, size, out / f"{name}.msh"))
             manifest["meshes"][name] = summary(tm)
             tms[name] = tm
     if args.check:

@@ -132,7 +132,9 @@ def run(args: argparse.Namespace) -> int:
             f"gmsh cannot be imported ({exc}); the PyPI gmsh wheel needs the system "
             "libraries libGLU, libGL and libX11 (e.g. apt-get install libglu1-mesa libxft2)"
         ) from exc
-    tm = femur.read_msh(msh)
+    from mechanics.io import read_mesh
+
+    tm = read_mesh(msh)
     if args.homogeneous:
         tm = homogenize(tm)
     png = plot_femurs([tm], [f"{args.variant.upper()} ({args.size})"], out / f"{stem}.png")
