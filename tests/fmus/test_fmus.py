@@ -1,0 +1,228 @@
+"""Mechanics.fmu and Biology.fmu built at the coarse size, driven through importers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from fmpy.fmi1 import FMICallException
+
+pytestmark = pytest.mark.fmu
+
+
+def status_of(exc: FMICallException) -> int:
+    return int(exc.status)
+
+
+def rho_field(n: int) -> np.ndarray:
+    return 800.0 + 300.0 * np.sin(np.linspace(0.0, 7.0, n))
+
+
+# ---------------------------------------------------------------- model description
+def test_both_fmus_validate_without_problems(built):
+    from fmpy.validation import validate_fmu
+
+    assert validate_fmu(str(built.mechanics)) == []
+    assert validate_fmu(str(built.biology)) == []
+
+
+def test_interfaces_share_n_and_node_order(built, open_fmu):
+    from mechanics.solver import MechanicsSolver
+
+    m, b = open_fmu("Mechanics"), open_fmu("Biology")
+    n = MechanicsSolver(built.tmesh, built.mechanics_config).n_coupling
+    for f, names in ((m, ("rho", "psi")), (b, ("psi", "rho"))):
+        for base in names:
+            assert [f"{base}[{i}]" in f.vr for i in (1, n)] == [True, True]
+            assert f"{base}[{n + 1}]" not in f.vr and f"{base}[0]" not in f.vr
+    c_m = np.load(built.unzipped["Mechanics"] / "resources/model/coupling.npz")
+    c_b = np.load(built.unzipped["Biology"] / "resources/model/coupling.npz")
+    assert np.array_equal(c_m["nodes"], c_b["nodes"])
+    mv = {v.name: v for v in m.md.modelVariables}
+    assert mv["rho[1]"].unit == "kg/m3" and mv["psi[1]"].unit == "MPa"
+    assert mv["load"].unit == "N" and mv["load_angle"].start == "-90.0"
+    assert all(v.description for v in m.md.modelVariables + b.md.modelVariables)
+    outs = [v for v in m.md.modelVariables if v.causality == "output"]
+    assert {v.name for v in outs} >= {"zone1.von_mises", "zone3.strain", "zone1.psi"}
+    assert len(m.md.initialUnknowns) == len(outs)
+    assert m.md.coSimulation.canGetAndSetFMUstate and m.md.coSimulation.canSerializeFMUstate
+
+
+def test_every_output_is_defined_after_initialization(open_fmu):
+    for name in ("Mechanics", "Biology"):
+        f = open_fmu(name)
+        f.init()
+        outs = [v.name for v in f.md.modelVariables if v.causality == "output"]
+        assert np.isfinite(f.get(outs)).all(), name
+
+
+# ---------------------------------------------------------------- numerics equality
+def test_mechanics_outputs_equal_in_process_solver(built, open_fmu):
+    from mechanics.solver import MechanicsSolver
+
+    s = MechanicsSolver(built.tmesh, built.mechanics_config)
+    rho = rho_field(s.n_coupling)
+    m = open_fmu("Mechanics")
+    m.init(rho=rho, load=1200.0, load_angle=-80.0)
+    m.set(load=2300.0)
+    m.slave.doStep(0.0, 0.05)
+    u0 = s.solve(rho, 1200.0, -80.0).u
+    sol = s.solve(rho, 2300.0, -80.0, u0=u0)
+    ref = s.outputs(sol.u, rho)
+    np.testing.assert_allclose(m.get_array("psi"), ref["psi_nodal"], rtol=1e-12, atol=0)
+    for z in ("zone1", "zone3"):
+        got = m.get([f"{z}.von_mises", f"{z}.strain", f"{z}.psi"])
+        want = [ref["zone_von_mises"][z], ref["zone_strain_eq"][z], ref["zone_psi"][z]]
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(
+        m.get(["head_displacement.x", "head_displacement.y"]), ref["load_displacement"], rtol=1e-12
+    )
+    assert ref["zone_von_mises"]["zone1"] > 0.1  # a loaded femur, not a trivial zero
+
+
+def test_biology_outputs_equal_in_process_step(built, open_fmu):
+    import biology
+
+    b = open_fmu("Biology")
+    n = len(b.array_vrs("psi"))
+    psi = 0.02 * (1.0 + np.cos(np.linspace(0.0, 5.0, n)))
+    b.init(psi=psi)
+    rho = np.full(n, built.biology_params.rho_ref)
+    for k in range(3):
+        b.slave.doStep(0.05 * k, 0.05)
+        rho = biology.step(rho, psi, 0.05, built.biology_params).rho
+    np.testing.assert_allclose(b.get_array("rho"), rho, rtol=1e-12, atol=0)
+    c = np.load(b.slave.unzipDirectory + "/resources/model/coupling.npz")
+    w = {z: c[f"w_{z}"] for z in ("zone1", "zone3")}
+    want = biology.zone_averages(rho, w)
+    np.testing.assert_allclose(
+        b.get(["zone1.rho", "zone3.rho"]), [want["zone1"], want["zone3"]], rtol=1e-12
+    )
+
+
+# ---------------------------------------------------------------- state
+def test_step_save_step_restore_step_is_bit_identical(open_fmu):
+    m = open_fmu("Mechanics")
+    n = len(m.array_vrs("rho"))
+    m.init(rho=rho_field(n), load=800.0)
+    m.slave.doStep(0.0, 0.05)
+    state = m.slave.getFMUstate()
+    m.set(load=1900.0)
+    m.set_array("rho", rho_field(n) * 1.1)
+    m.slave.doStep(0.05, 0.05)
+    first = m.get_array("psi")
+    m.slave.setFMUstate(state)
+    assert m.get(["load"])[0] == 800.0  # inputs are part of the state
+    m.set(load=1900.0)
+    m.set_array("rho", rho_field(n) * 1.1)
+    m.slave.doStep(0.05, 0.05)  # the restored time is 0.05
+    assert np.array_equal(m.get_array("psi"), first)
+    m.slave.freeFMUstate(state)
+
+
+def test_serialized_state_continues_identically_in_a_fresh_instance(open_fmu):
+    for name, inputs, change in (
+        ("Mechanics", {"load": 1000.0}, {"load": 1500.0}),
+        ("Biology", {}, None),
+    ):
+        a = open_fmu(name, "a")
+        n = len(a.array_vrs("rho"))
+        if name == "Biology":
+            inputs = {"psi": np.full(n, 0.015)}
+        a.init(**inputs)
+        a.slave.doStep(0.0, 0.05)
+        data = a.slave.serializeFMUstate(a.slave.getFMUstate())
+        fresh = open_fmu(name, "fresh")
+        fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(data))
+        for f in (a, fresh):
+            if change:
+                f.set(**change)
+            f.slave.doStep(0.05, 0.05)
+        out = "psi" if name == "Mechanics" else "rho"
+        assert np.array_equal(a.get_array(out), fresh.get_array(out)), name
+
+
+def test_instances_in_one_process_are_independent(open_fmu):
+    a, b = open_fmu("Mechanics", "a"), open_fmu("Mechanics", "b")
+    a.init(load=500.0)
+    b.init(load=2500.0)
+    a.slave.doStep(0.0, 0.05)
+    b.slave.doStep(0.0, 0.05)
+    pa, pb = a.get_array("psi"), b.get_array("psi")
+    assert pb.max() > 4 * pa.max()
+    c = open_fmu("Mechanics", "c")
+    c.init(load=500.0)
+    c.slave.doStep(0.0, 0.05)
+    assert np.array_equal(c.get_array("psi"), pa)
+
+
+# ---------------------------------------------------------------- errors
+def test_bad_inputs_give_error_and_the_fmu_recovers(open_fmu, capsys):
+    m = open_fmu("Mechanics")
+    n = len(m.array_vrs("rho"))
+    m.init(load=1000.0)
+    good = m.get_array("psi")
+    rho = np.full(n, 800.0)
+    rho[6] = -5.0
+    with pytest.raises(FMICallException) as e:
+        m.set_array("rho", rho)
+    assert status_of(e.value) == 3
+    assert "rho[7]" in capsys.readouterr().out
+    with pytest.raises(FMICallException):
+        m.set(load=float("nan"))
+    m.set_array("rho", np.full(n, 800.0))
+    m.slave.doStep(0.0, 0.05)
+    assert np.array_equal(m.get_array("psi"), good)  # nothing bad was stored
+
+    b = open_fmu("Biology")
+    b.init()
+    for bad in (-1e-3, float("inf")):
+        with pytest.raises(FMICallException) as e:
+            b.set(**{"psi[3]": bad})
+        assert status_of(e.value) == 3
+    assert "psi[3]" in capsys.readouterr().out
+    b.slave.doStep(0.0, 0.05)
+
+
+def test_invalid_parameter_is_an_error_at_initialization(open_fmu, capsys):
+    b = open_fmu("Biology")
+    b.slave.setupExperiment(startTime=0.0)
+    b.slave.enterInitializationMode()
+    b.set(rho_min=5000.0)
+    with pytest.raises(FMICallException) as e:
+        b.slave.exitInitializationMode()
+    assert status_of(e.value) == 3 and "rho_min" in capsys.readouterr().out
+    b.set(rho_min=10.0)
+    b.slave.exitInitializationMode()
+    b.slave.doStep(0.0, 0.05)
+
+
+def test_newton_failure_is_a_discard_with_state_unchanged(open_fmu):
+    m = open_fmu("Mechanics")
+    m.slave.setupExperiment(startTime=0.0)
+    m.slave.enterInitializationMode()
+    m.slave.setInteger([m.vr["newton.max_iter"], m.vr["newton.max_substeps"]], [2, 1])
+    m.slave.exitInitializationMode()
+    before = m.get_array("psi")
+    m.set(load=3.0e5)
+    with pytest.raises(FMICallException) as e:
+        m.slave.doStep(0.0, 0.05)
+    assert status_of(e.value) == 2
+    assert np.array_equal(m.get_array("psi"), before)
+    assert m.slave.getRealStatus(2) == 0.0  # fmi2LastSuccessfulTime
+    m.set(load=0.0)
+    m.slave.doStep(0.0, 0.05)  # same communication point: the time did not advance
+
+
+def test_calls_out_of_order_give_error_status(open_fmu):
+    m = open_fmu("Mechanics")
+    with pytest.raises(FMICallException) as e:
+        m.slave.doStep(0.0, 0.05)
+    assert status_of(e.value) == 3
+    m.init()
+    with pytest.raises(FMICallException) as e:
+        m.slave.doStep(1.0, 0.05)  # wrong current time
+    assert status_of(e.value) == 3
+    with pytest.raises(FMICallException) as e:
+        m.set(**{"psi[1]": 1.0})  # an output
+    assert status_of(e.value) == 3
+    m.slave.doStep(0.0, 0.05)
