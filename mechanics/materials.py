@@ -184,7 +184,8 @@ def neo_hookean(
     """
     if hypothesis == "plane_strain":
         l3 = np.ones(F.shape[2:])
-        P, P33, A, _, _, _, psi, J = _neo_hookean_3d(F, l3, lam, mu)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            P, P33, A, _, _, _, psi, J = _neo_hookean_3d(F, l3, lam, mu)
         return Response(P=P, A=A, psi=psi, lambda3=l3, P33=P33, J=J)
     with np.errstate(invalid="ignore", divide="ignore"):
         l3 = neo_hookean_lambda3(det2(F), lam, mu)

@@ -53,6 +53,9 @@ class NewtonResult:
     load_fraction: float = 1.0
 
 
+#: Relative increment regarded as round-off.
+_ROUNDOFF = 1e-12
+
 Evaluate = Callable[[np.ndarray, float], tuple[np.ndarray, sp.csr_matrix]]
 
 
@@ -63,6 +66,7 @@ def _newton_run(
     free: np.ndarray,
     f_norm: float,
     cfg: NewtonConfig,
+    length_scale: float,
 ) -> tuple[np.ndarray, bool, list[float], list[float], str]:
     """One Newton run at a fixed load fraction; returns (u, ok, res, inc, message)."""
     u = u.copy()
@@ -86,6 +90,12 @@ def _newton_run(
         )
         if res <= tol and inc_ok:
             return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
+        floor = _ROUNDOFF * (float(np.linalg.norm(u[free])) + length_scale * np.sqrt(free.size))
+        if it >= 2 and inc_hist[-1] <= floor:
+            # The increment is at round-off: no further progress is possible (the
+            # residual floor of a finite-strain formulation is ~eps * mu * area).
+            if res <= 1e3 * tol + 1e-6 * res_hist[0]:
+                return u, True, res_hist, inc_hist, f"converged to round-off in {it} iteration(s)"
         if it == cfg.max_iter:
             break
         try:
@@ -107,6 +117,7 @@ def newton_solve(
     fixed_values: np.ndarray,
     f_norm: float,
     config: NewtonConfig,
+    length_scale: float = 1.0,
 ) -> tuple[np.ndarray, NewtonResult]:
     """Solve ``r(u, 1)[free] = 0`` with ``u[fixed] = fixed_values``.
 
@@ -129,6 +140,12 @@ def newton_solve(
         Norm of the external force for the relative residual test (N).
     config
         Newton settings.
+    length_scale
+        Size of the body (mm); with the dof count it sets the round-off level of
+        the increment (``1e-12 * (||u|| + L sqrt(n_free))``): when the increment is
+        that small and the residual within 1000 x its tolerance, the run is reported
+        converged to round-off (the residual floor of a finite-strain formulation
+        is ~ eps * mu * area, independent of the load).
 
     Returns
     -------
@@ -137,7 +154,7 @@ def newton_solve(
     """
     u = np.array(u0, dtype=float, copy=True)
     u[fixed] = fixed_values
-    u1, ok, res, inc, msg = _newton_run(evaluate, u, 1.0, free, f_norm, config)
+    u1, ok, res, inc, msg = _newton_run(evaluate, u, 1.0, free, f_norm, config, length_scale)
     iters = len(inc)
     if ok or config.max_substeps == 0:
         return u1, NewtonResult(
@@ -156,7 +173,9 @@ def newton_solve(
         s_try = min(1.0, s_done + ds)
         u_try = u.copy()
         u_try[fixed] = s_try * np.asarray(fixed_values)
-        u_new, ok, res, inc, msg = _newton_run(evaluate, u_try, s_try, free, f_norm, config)
+        u_new, ok, res, inc, msg = _newton_run(
+            evaluate, u_try, s_try, free, f_norm, config, length_scale
+        )
         iters += len(inc)
         if ok:
             u, s_done, steps = u_new, s_try, steps + 1

@@ -512,7 +512,14 @@ class MechanicsSolver:
             # Scale of the reactions of the prescribed motion for the relative test.
             f_norm = max(f_norm, float(np.linalg.norm(self._reaction_scale(fixed_vals, rho))))
         u, res = newton_solve(
-            evaluate, u0, free, self.fixed_dofs, fixed_vals, f_norm, self.config.newton
+            evaluate,
+            u0,
+            free,
+            self.fixed_dofs,
+            fixed_vals,
+            f_norm,
+            self.config.newton,
+            length_scale=float(np.ptp(self.mesh.p, axis=1).max()),
         )
         if raise_on_failure and not res.converged:
             raise NewtonConvergenceError(f"mechanics Newton failed: {res.message}", res)

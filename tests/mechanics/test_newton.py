@@ -1,0 +1,88 @@
+"""Newton: quadratic convergence, load substepping, failure reported in the result."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+from mech_helpers import mixed_mesh, nonuniform_density
+
+from mechanics.config import MechanicsConfig, NewtonConfig
+from mechanics.errors import NewtonConvergenceError
+from mechanics.newton import NewtonResult
+from mechanics.solver import MechanicsSolver
+
+
+def _solver(**newton):
+    cfg = MechanicsConfig(
+        thickness=1.0,
+        newton=NewtonConfig(**{"rtol": 1e-10, "atol": 0.0, "inc_rtol": 1e-9, **newton}),
+    )
+    return MechanicsSolver(mixed_mesh(8, 4), cfg)
+
+
+@pytest.mark.parametrize("hypothesis", ["plane_stress", "plane_strain"])
+def test_newton_converges_quadratically(hypothesis):
+    s = MechanicsSolver(
+        mixed_mesh(8, 4),
+        MechanicsConfig(
+            hypothesis=hypothesis,
+            thickness=1.0,
+            newton=NewtonConfig(rtol=1e-10, atol=0.0, inc_rtol=1e-10, max_substeps=0),
+        ),
+    )
+    rho = nonuniform_density(s)
+    sol = s.solve(rho, 10.0, -60.0)  # bending of the cantilever, strains of several %
+    res = np.array(sol.newton.residual_norms)
+    assert sol.newton.converged, sol.newton.message
+    assert sol.newton.substeps == 1
+    # Orders from the iterates above the round-off floor.
+    r = res[res > 1e-10 * res[0]]
+    assert r.size >= 4, res
+    orders = np.log(r[2:] / r[1:-1]) / np.log(r[1:-1] / r[:-2])
+    assert orders[-1] > 1.8, (res, orders)
+
+
+def test_substepping_rescues_a_large_load():
+    s = _solver(max_iter=6)
+    sol = s.solve(None, 200.0, -90.0)  # too large for 6 iterations from zero
+    assert sol.newton.converged, sol.newton.message
+    assert sol.newton.substeps > 1
+    ref = _solver(max_iter=40, max_substeps=0).solve(None, 200.0, -90.0)
+    if ref.newton.converged:
+        assert np.allclose(sol.u, ref.u, atol=1e-7 * np.abs(ref.u).max())
+
+
+def test_failure_is_reported_not_raised():
+    s = _solver(max_iter=1, max_substeps=0)
+    sol = s.solve(None, 50.0, -90.0)
+    assert isinstance(sol.newton, NewtonResult)
+    assert not sol.newton.converged
+    assert "no convergence" in sol.newton.message
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sol.newton.converged = True  # type: ignore[misc]
+    with pytest.raises(NewtonConvergenceError, match="Newton failed"):
+        s.solve(None, 50.0, -90.0, raise_on_failure=True)
+
+
+def test_inverting_load_fails_cleanly():
+    s = _solver(max_substeps=2, max_iter=8)
+    sol = s.solve(None, 1e9, -90.0)
+    assert not sol.newton.converged
+    assert sol.newton.load_fraction < 1.0
+
+
+def test_zero_load_gives_zero_displacement():
+    s = _solver()
+    sol = s.solve(None, 0.0)
+    assert sol.newton.converged and sol.newton.iterations == 0
+    assert np.all(sol.u == 0.0)
+
+
+def test_warm_start_converges_in_fewer_iterations():
+    s = _solver()
+    a = s.solve(None, 30.0, -90.0)
+    b = s.solve(None, 31.0, -90.0, u0=a.u)
+    c = s.solve(None, 31.0, -90.0)
+    assert b.newton.converged and c.newton.converged
+    assert b.newton.iterations < c.newton.iterations
+    assert np.allclose(b.u, c.u, atol=1e-8 * np.abs(c.u).max())
