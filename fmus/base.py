@@ -80,7 +80,8 @@ class RealSpec:
         start value(s) (inputs and parameters); outputs start at ``start`` too
         (NaN if not given) until the slave computes them.
     positive, nonnegative, finite
-        checks applied by ``set_real`` before anything is stored.
+        checks applied by ``set_real`` before anything is stored (``nonnegative``
+        accepts values down to ``-nonnegative_tol``, round-off of the sender).
     """
 
     name: str
@@ -91,6 +92,7 @@ class RealSpec:
     start: float | np.ndarray = float("nan")
     positive: bool = False
     nonnegative: bool = False
+    nonnegative_tol: float = 0.0
     finite: bool = True
 
 
@@ -188,6 +190,7 @@ class VectorSlave(Fmi2Slave):
         self._settable_step = np.zeros(n, dtype=bool)  # in step mode
         self._check_pos = np.zeros(n, dtype=bool)
         self._check_nonneg = np.zeros(n, dtype=bool)
+        self._nonneg_floor = np.zeros(n)
         self._check_finite = np.zeros(n, dtype=bool)
         for b, (spec, lo, hi) in enumerate(
             zip(self._real_specs, offsets[:-1], offsets[1:], strict=True)
@@ -203,6 +206,7 @@ class VectorSlave(Fmi2Slave):
             self._settable_step[sl] = spec.causality == "input"
             self._check_pos[sl] = spec.positive
             self._check_nonneg[sl] = spec.nonnegative
+            self._nonneg_floor[sl] = -abs(spec.nonnegative_tol)
             self._check_finite[sl] = spec.finite
         self._block_offsets = offsets
         self._int_values = np.array([s.start for s in self._int_specs], dtype=np.int64)
@@ -300,7 +304,7 @@ class VectorSlave(Fmi2Slave):
                 f"{self.variable_name(vr)} ({spec.causality}) cannot be set in {self.mode} mode"
             )
         bad = (self._check_finite[idx] & ~np.isfinite(vals)) | (self._check_pos[idx] & ~(vals > 0))
-        bad |= self._check_nonneg[idx] & ~(vals >= 0)
+        bad |= self._check_nonneg[idx] & ~(vals >= self._nonneg_floor[idx])
         if bad.any():
             k = int(np.flatnonzero(bad)[0])
             vr = int(idx[k])

@@ -2,7 +2,8 @@
 
 Variables (N coupling nodes, order of ``resources/model/coupling.npz``):
 
-- inputs ``psi[1..N]`` (MPa), nodal psi_neo from the mechanics, finite and >= 0;
+- inputs ``psi[1..N]`` (MPa), nodal psi_neo from the mechanics, finite and >= 0
+  (round-off down to -1e-12 MPa accepted, as in :mod:`biology`);
 - outputs ``rho[1..N]`` (kg/m3), ``<zone>.rho`` (kg/m3, zone average density) and
   ``<zone>.stimulus`` (MPa, zone average of (rho/rho*)^(n-m) psi_neo) per zone;
 - parameters: every numeric field of :class:`biology.BiologyParams` (``c``, ``n``, ``m``,
@@ -56,6 +57,7 @@ class Biology(VectorSlave):
             description="nodal strain energy density psi_neo of the base material",
             start=0.0,
             nonnegative=True,
+            nonnegative_tol=biology.source.PSI_ROUNDOFF,
         )
         self.add_real(
             "rho",
