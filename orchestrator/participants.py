@@ -232,8 +232,8 @@ def indexed_value_references(model_description: Any) -> dict[str, np.ndarray]:
     Returns
     -------
     dict
-        base name -> value references ordered by index (0..n-1; an index gap is
-        an error).
+        base name -> value references ordered by index (``name[1..n]`` as FMI
+        structured naming, or ``name[0..n-1]``; an index gap is an error).
     """
     found: dict[str, dict[int, int]] = {}
     for v in model_description.modelVariables:
@@ -243,9 +243,16 @@ def indexed_value_references(model_description: Any) -> dict[str, np.ndarray]:
     out = {}
     for base, d in found.items():
         n = len(d)
-        if sorted(d) != list(range(n)):
-            raise ParticipantConfigError(f"FMU variables {base}[i] are not indexed 0..{n - 1}")
-        out[base] = np.array([d[i] for i in range(n)], dtype=np.uint32)
+        idx = sorted(d)
+        if idx == list(range(1, n + 1)):  # FMI structured naming: name[1..n]
+            first = 1
+        elif idx == list(range(n)):
+            first = 0
+        else:
+            raise ParticipantConfigError(
+                f"FMU variables {base}[i] are not indexed 1..{n} (or 0..{n - 1})"
+            )
+        out[base] = np.array([d[i + first] for i in range(n)], dtype=np.uint32)
     return out
 
 
@@ -266,6 +273,10 @@ class FMUParticipant:
         Admissible range of each output field.
     extra_outputs
         Other indexed outputs to read in :meth:`get_outputs` (field -> base).
+    step_inputs
+        ``step_inputs(t, H) -> {name: float}``: scalar Real inputs set before
+        each ``doStep`` (e.g. the mechanics' ``load`` and ``load_angle`` at
+        ``t + H``).
     name
         Instance name, used in messages.
     t0
@@ -281,6 +292,7 @@ class FMUParticipant:
         parameters: Mapping[str, Any] | None = None,
         bounds: Mapping[str, tuple[float, float]] | None = None,
         extra_outputs: Mapping[str, str] | None = None,
+        step_inputs: Callable[[float, float], Mapping[str, float]] | None = None,
         name: str | None = None,
         t0: float = 0.0,
     ) -> None:
@@ -297,6 +309,8 @@ class FMUParticipant:
         self._in_vr = {f: self._lookup(vrs, b) for f, b in inputs.items()}
         self._out_vr = {f: self._lookup(vrs, b) for f, b in outputs.items()}
         self._extra_vr = {f: self._lookup(vrs, b) for f, b in (extra_outputs or {}).items()}
+        self._byname = {v.name: v for v in self.md.modelVariables}
+        self.step_inputs = step_inputs
         self._unzipdir = fmpy.extract(self.path)
         cs = self.md.coSimulation
         if cs is None:
@@ -353,6 +367,13 @@ class FMUParticipant:
             self._call("setReal", vr, _vec(values, f, vr.size, self.name))
 
     def do_step(self, t: float, H: float) -> None:  # noqa: D102
+        if self.step_inputs is not None:
+            vals = dict(self.step_inputs(t, H))
+            for k in vals:
+                if k not in self._byname:
+                    raise ParticipantConfigError(f"FMU {self.name}: no variable {k!r}")
+            vr = [self._byname[k].valueReference for k in vals]
+            self._call("setReal", vr, [float(v) for v in vals.values()])
         self._call("doStep", currentCommunicationPoint=t, communicationStepSize=H)
 
     def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
@@ -386,3 +407,63 @@ class FMUParticipant:
         self._states = []
         self._call("terminate")
         self.fmu.freeInstance()
+
+
+def _start_value(md: Any, name: str, default: float) -> float:
+    for v in md.modelVariables:
+        if v.name == name and v.start is not None:
+            return float(v.start)
+    return default
+
+
+def mechanics_fmu(
+    path: str,
+    load: Callable[[float], tuple[float, float]],
+    *,
+    parameters: Mapping[str, Any] | None = None,
+    name: str = "mechanics",
+) -> FMUParticipant:
+    """Open the Mechanics FMU as a participant: input ``rho[i]``, output ``psi[i]``.
+
+    Before every ``doStep(t, H)`` the scalar inputs ``load`` and ``load_angle``
+    are set to ``load(t + H)`` (the same backward-Euler load as
+    :class:`MechanicsParticipant`).
+    """
+
+    def step_inputs(t: float, H: float) -> dict[str, float]:
+        f, a = load(t + H)
+        return {"load": float(f), "load_angle": float(a)}
+
+    return FMUParticipant(
+        path,
+        inputs={"rho": "rho"},
+        outputs={"psi": "psi"},
+        parameters=parameters,
+        bounds={"psi": (0.0, np.inf)},
+        step_inputs=step_inputs,
+        name=name,
+    )
+
+
+def biology_fmu(
+    path: str, *, parameters: Mapping[str, Any] | None = None, name: str = "biology"
+) -> FMUParticipant:
+    """Open the Biology FMU as a participant: input ``psi[i]``, output ``rho[i]``.
+
+    The density bounds of the accelerated field are the FMU's ``rho_min`` and
+    ``rho_max`` (overridden by ``parameters`` when given there).
+    """
+    import fmpy
+
+    md = fmpy.read_model_description(str(path))
+    p = dict(parameters or {})
+    lo = float(p.get("rho_min", _start_value(md, "rho_min", 0.0)))
+    hi = float(p.get("rho_max", _start_value(md, "rho_max", np.inf)))
+    return FMUParticipant(
+        path,
+        inputs={"psi": "psi"},
+        outputs={"rho": "rho"},
+        parameters=parameters,
+        bounds={"rho": (lo, hi)},
+        name=name,
+    )

@@ -1,0 +1,115 @@
+"""The master through real FMUs (fmpy): rollback by FMU state, and the standalone script.
+
+Builds Mechanics.fmu and Biology.fmu for the bone rectangle of
+``test_master_rectangle.py`` with :func:`fmus.build.build_model_fmus`.
+"""
+
+from __future__ import annotations
+
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
+from orchestrator.participants import biology_fmu, mechanics_fmu
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_master_rectangle import PARAMS, TIME, load, run, tight  # noqa: E402
+
+pytestmark = pytest.mark.fmu
+
+SCRIPT = Path(__file__).parents[2] / "orchestrator" / "examples" / "standalone_fmpy.py"
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory):
+    from fmus.build import build_model_fmus
+    from mechanics.config import MechanicsConfig, NewtonConfig
+    from mechanics.shapes import rectangle
+    from mechanics.solver import MechanicsSolver
+
+    tm = rectangle(
+        40.0,
+        10.0,
+        12,
+        3,
+        zones={"zone1": lambda c: c[0] < 10.0, "zone2": lambda c: c[0] > 30.0},
+    )
+    cfg = MechanicsConfig(newton=NewtonConfig(rtol=1e-10, atol=1e-12, inc_rtol=1e-9))
+    out = tmp_path_factory.mktemp("fmus")
+    paths = build_model_fmus(tm, cfg, PARAMS, out)
+    return MechanicsSolver(tm, cfg), paths
+
+
+def fmu_run(paths, cfg, time, load_fn=load):
+    M = mechanics_fmu(str(paths["Mechanics"]), load_fn)
+    B = biology_fmu(str(paths["Biology"]))
+    try:
+        rho0 = B.get_outputs()["rho"]
+        return run_coupled(M, B, time, cfg, rho0=rho0)
+    finally:
+        M.terminate()
+        B.terminate()
+
+
+def test_iterative_run_through_fmus_equals_in_process(model):
+    solver, paths = model
+    cfg = tight(1e-10, acceleration="iqn_ils")
+    rf = fmu_run(paths, cfg, TIME)
+    ri = run(solver, cfg)
+    # every step rolled the FMUs back by FMU state several times
+    assert min(s.iterations for s in rf.steps[1:]) >= 3
+    assert rf.iterations.tolist() == ri.iterations.tolist()
+    np.testing.assert_allclose(rf.final["rho"], ri.final["rho"], rtol=0, atol=1e-9 * 800)
+    np.testing.assert_allclose(
+        rf.final["psi"], ri.final["psi"], rtol=0, atol=1e-9 * np.max(ri.final["psi"])
+    )
+    assert set(rf.total_time_in()) == {"mechanics", "biology"}
+
+
+def test_fmu_participant_reports_bounds_and_rejects_wrong_input_shapes(model):
+    _, paths = model
+    B = biology_fmu(str(paths["Biology"]))
+    try:
+        assert B.bounds["rho"] == (PARAMS.rho_min, PARAMS.rho_max)
+        with pytest.raises(ValueError, match="shape"):
+            B.set_inputs({"psi": np.zeros(3)})
+    finally:
+        B.terminate()
+
+
+def test_standalone_fmpy_script_matches_orchestrator_loose_gauss_seidel(model, tmp_path):
+    _, paths = model
+    out = tmp_path / "standalone.npz"
+    subprocess.run(
+        [
+            sys.executable,
+            str(SCRIPT),
+            str(paths["Mechanics"]),
+            str(paths["Biology"]),
+            "1.0",
+            "0.1",
+            str(out),
+        ],
+        check=True,
+        timeout=120,
+    )
+    got = np.load(out)
+    script_load = runpy.run_path(str(SCRIPT), run_name="standalone")["load"]
+    res = fmu_run(
+        paths,
+        CouplingConfig(mode="loose", scheme="gauss_seidel", order="mechanics_first"),
+        TimeConfig(t_end=1.0, dt=0.1),
+        load_fn=lambda t: (script_load(t), -90.0),
+    )
+    assert np.ptp(res.final["rho"]) > 100.0
+    # same algorithm; the step sizes may differ in the last bit (k dt vs grid differences),
+    # which the mechanics Newton (rtol 1e-10) can turn into ~1e-11 relative differences
+    np.testing.assert_allclose(got["rho"], res.final["rho"], rtol=1e-9, atol=0)
+    np.testing.assert_allclose(
+        got["psi"], res.final["psi"], rtol=0, atol=1e-9 * np.max(res.final["psi"])
+    )
