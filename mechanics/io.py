@@ -10,7 +10,6 @@ Both gmsh 4.1 (meshio ``cell_sets``, which keep several physical groups per
 entity) and 2.2 files (``gmsh:physical`` with one element copy per group) are
 read. Quadratic triangles (``triangle6``) and lines (``line3``) are reduced to
 their corner nodes: the geometry is linear, the displacement P2 on it.
-Triangles are oriented counter-clockwise.
 """
 
 from __future__ import annotations
@@ -85,7 +84,7 @@ def read_mesh(
         raise MeshFileError(f"mesh file {str(path)!r} does not exist")
     try:
         m = meshio.read(path)
-    except Exception as exc:  # meshio raises many types
+    except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
         raise MeshFileError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
     tri_blocks = [i for i, c in enumerate(m.cells) if c.type in _TRI]
     if not tri_blocks:
@@ -126,17 +125,17 @@ def read_mesh(
         return (s[:, 0] * n_pts + s[:, 1]) * n_pts + s[:, 2]
 
     ukeys, first = np.unique(keys(all_tri), return_index=True)
-    t_orig = all_tri[first].T  # (3, n_el), original point numbering
+    # Elements in order of first appearance in the file; rank maps sorted key -> element.
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    t_orig = all_tri[first[order]].T  # (3, n_el), original point numbering
     used = np.unique(t_orig)
     remap = np.full(n_pts, -1, dtype=np.int64)
     remap[used] = np.arange(used.size)
     p = pts[used, :2].T.copy()
     t = remap[t_orig]
-    a = p[:, t[1]] - p[:, t[0]]
-    b = p[:, t[2]] - p[:, t[0]]
-    cw = (a[0] * b[1] - a[1] * b[0]) < 0
-    t[1, cw], t[2, cw] = t[2, cw].copy(), t[1, cw].copy()
-    mesh = skfem.MeshTri(p, t)
+    mesh = skfem.MeshTri(p, t)  # orientation is irrelevant (scikit-fem sorts t, uses |det J|)
 
     regions: dict[str, np.ndarray] = {}
     zones: dict[str, np.ndarray] = {}
@@ -144,7 +143,7 @@ def read_mesh(
     for name, parts in groups.items():
         if dim_of[name] == 2:
             tri = np.concatenate([corners[bi][idx] for bi, idx in parts])
-            el = np.unique(np.searchsorted(ukeys, keys(tri)))
+            el = np.unique(rank[np.searchsorted(ukeys, keys(tri))])
             (zones if name.startswith("zone") else regions)[name] = el.astype(np.int64)
         else:
             seg = np.concatenate([np.asarray(m.cells[bi].data[idx, :2]) for bi, idx in parts])
@@ -187,12 +186,20 @@ def write_mesh(tmesh: TaggedMesh, path: str | Path) -> None:
         field_data[name] = np.array([tag, 1])
         cells.append(("line", mesh.facets[:, np.asarray(fac, dtype=np.int64)].T))
         phys.append(np.full(len(fac), tag))
-    for group in (tmesh.regions, tmesh.zones):
-        for name, el in group.items():
-            tag += 1
-            field_data[name] = np.array([tag, 2])
-            cells.append(("triangle", mesh.t[:, np.asarray(el, dtype=np.int64)].T))
-            phys.append(np.full(len(el), tag))
+    # One block for all elements in mesh order (region tag per element), so that
+    # read_mesh restores the element numbering; then one extra block per zone.
+    region_tag = np.zeros(tmesh.n_elements, dtype=np.int64)
+    for name, el in tmesh.regions.items():
+        tag += 1
+        field_data[name] = np.array([tag, 2])
+        region_tag[np.asarray(el, dtype=np.int64)] = tag
+    cells.append(("triangle", mesh.t.T))
+    phys.append(region_tag)
+    for name, el in tmesh.zones.items():
+        tag += 1
+        field_data[name] = np.array([tag, 2])
+        cells.append(("triangle", mesh.t[:, np.asarray(el, dtype=np.int64)].T))
+        phys.append(np.full(len(el), tag))
     out = meshio.Mesh(
         pts,
         cells,

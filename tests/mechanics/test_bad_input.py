@@ -1,0 +1,176 @@
+"""Bad input raises errors that name the problem."""
+
+import numpy as np
+import pytest
+import skfem
+from mech_helpers import mixed_mesh
+
+from mechanics import shapes
+from mechanics.config import (
+    MechanicsConfig,
+    NeoHookeanBone,
+    NewtonConfig,
+    SaintVenantKirchhoff,
+)
+from mechanics.errors import (
+    BoundaryError,
+    ConfigError,
+    DensityError,
+    MaterialError,
+    MechanicsError,
+    MeshError,
+)
+from mechanics.mesh import TaggedMesh
+from mechanics.solver import MechanicsSolver
+
+
+@pytest.fixture(scope="module")
+def solver():
+    return MechanicsSolver(mixed_mesh(), MechanicsConfig(thickness=1.0))
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [(-1.0, "must be > 0"), (0.0, "must be > 0"), (np.nan, "non-finite"), (np.inf, "non-finite")],
+)
+def test_bad_density_values(solver, value, match):
+    rho = np.full(solver.n_coupling, 800.0)
+    rho[3] = value
+    with pytest.raises(DensityError, match=match):
+        solver.solve(rho, 10.0)
+
+
+def test_density_wrong_length(solver):
+    with pytest.raises(DensityError, match=rf"shape \({solver.n_coupling},\)"):
+        solver.solve(np.full(solver.n_coupling + 1, 800.0), 10.0)
+
+
+def test_errors_are_value_errors():
+    assert issubclass(DensityError, ValueError) and issubclass(MeshError, MechanicsError)
+
+
+def test_region_without_material():
+    with pytest.raises(MaterialError, match=r"\['stem'\] have no material"):
+        MechanicsSolver(
+            mixed_mesh(),
+            MechanicsConfig(
+                materials={
+                    "cortical": NeoHookeanBone(lam=1, mu=1),
+                    "spongy": NeoHookeanBone(lam=1, mu=1),
+                }
+            ),
+        )
+
+
+def test_unknown_material_type():
+    with pytest.raises(MaterialError, match="must be NeoHookeanBone or SaintVenantKirchhoff"):
+        MechanicsConfig(materials={"bone": "steel"})
+
+
+def test_bone_region_needs_neo_hookean():
+    tm = shapes.rectangle(region="bone")
+    with pytest.raises(MaterialError, match="bone region 'bone' needs a NeoHookeanBone"):
+        MechanicsSolver(tm, MechanicsConfig(materials={"bone": SaintVenantKirchhoff(E=1, nu=0.3)}))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        ({"lam": 1.0, "mu": -1.0}, "NeoHookeanBone.mu"),
+        ({"lam": np.nan, "mu": 1.0}, "NeoHookeanBone.lam"),
+        ({"lam": 1.0, "mu": 1.0, "rho_ref": 0.0}, "NeoHookeanBone.rho_ref"),
+    ],
+)
+def test_bad_material_parameters(kwargs, match):
+    with pytest.raises(MaterialError, match=match):
+        NeoHookeanBone(**kwargs)
+
+
+def test_bad_svk_poisson_ratio():
+    with pytest.raises(MaterialError, match="nu must be in"):
+        SaintVenantKirchhoff(E=1.0, nu=0.5)
+
+
+def test_bad_config_values():
+    with pytest.raises(ConfigError, match="thickness"):
+        MechanicsConfig(thickness=0.0)
+    with pytest.raises(ConfigError, match="hypothesis"):
+        MechanicsConfig(hypothesis="axisymmetric")
+    with pytest.raises(ConfigError, match="supports"):
+        MechanicsConfig(supports={"fixed": "z"})
+    with pytest.raises(ConfigError, match="max_iter"):
+        NewtonConfig(max_iter=0)
+
+
+def test_missing_support_boundary():
+    tm = shapes.rectangle(fixed=None)
+    with pytest.raises(BoundaryError, match="support boundary 'fixed' is missing"):
+        MechanicsSolver(tm, MechanicsConfig())
+
+
+def test_empty_support_boundary():
+    tm = shapes.rectangle()
+    tm = TaggedMesh(
+        mesh=tm.mesh,
+        regions=tm.regions,
+        boundaries={**tm.boundaries, "fixed": np.array([], dtype=np.int64)},
+    )
+    with pytest.raises(BoundaryError, match="support boundary 'fixed' is empty"):
+        MechanicsSolver(tm, MechanicsConfig())
+
+
+def test_load_on_missing_or_empty_boundary():
+    tm = shapes.rectangle(load=None)
+    s = MechanicsSolver(tm, MechanicsConfig())
+    with pytest.raises(BoundaryError, match="load boundary 'load' is missing"):
+        s.solve(None, 100.0)
+    assert s.solve(None, 0.0).newton.converged  # no load needs no load boundary
+    tm = shapes.rectangle()
+    tm = TaggedMesh(
+        mesh=tm.mesh,
+        regions=tm.regions,
+        boundaries={**tm.boundaries, "load": np.array([], dtype=np.int64)},
+    )
+    s = MechanicsSolver(tm, MechanicsConfig())
+    with pytest.raises(BoundaryError, match="load boundary 'load' is empty"):
+        s.solve(None, 100.0)
+
+
+def test_element_without_region():
+    tm = shapes.rectangle()
+    regions = {"bone": tm.regions["bone"][1:]}
+    with pytest.raises(MeshError, match="belong to no region"):
+        MechanicsSolver(
+            TaggedMesh(mesh=tm.mesh, regions=regions, boundaries=tm.boundaries), MechanicsConfig()
+        )
+
+
+def test_degenerate_element():
+    tm = shapes.rectangle(1.0, 1.0, 2, 2)
+    p = tm.mesh.p.copy()
+    centre = np.flatnonzero(np.all(np.isclose(p, 0.5), axis=0))[0]
+    p[:, centre] = [1.0, 0.5]  # the centre collapses onto the right side midpoint
+    bad = TaggedMesh(mesh=skfem.MeshTri(p, tm.mesh.t), regions=tm.regions, boundaries=tm.boundaries)
+    with pytest.raises(MeshError, match="degenerate"):
+        MechanicsSolver(bad, MechanicsConfig())
+
+
+def test_inverted_element():
+    tm = shapes.rectangle(1.0, 1.0, 2, 2)
+    p = tm.mesh.p.copy()
+    centre = np.flatnonzero(np.all(np.isclose(p, 0.5), axis=0))[0]
+    p[:, centre] = [1.3, 0.4]  # pushed outside: elements fold over
+    bad = TaggedMesh(mesh=skfem.MeshTri(p, tm.mesh.t), regions=tm.regions, boundaries=tm.boundaries)
+    with pytest.raises(MeshError, match="inverted"):
+        MechanicsSolver(bad, MechanicsConfig())
+
+
+def test_missing_required_tag_in_validate():
+    tm = shapes.rectangle()
+    with pytest.raises(MeshError, match=r"missing zone tag\(s\) \['zone1'\]"):
+        tm.validate(required_zones=("zone1",))
+
+
+def test_bad_displacement_shape(solver):
+    with pytest.raises(ValueError, match="u must have shape"):
+        solver.psi_nodal(np.zeros(3))
