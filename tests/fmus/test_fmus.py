@@ -226,3 +226,38 @@ def test_calls_out_of_order_give_error_status(open_fmu):
         m.set(**{"psi[1]": 1.0})  # an output
     assert status_of(e.value) == 3
     m.slave.doStep(0.0, 0.05)
+
+
+# ---------------------------------------------------------------- fmpy simulate_fmu
+def test_simulate_mechanics_alone_with_the_walking_load_as_input(built):
+    from fmpy import simulate_fmu
+
+    from mechanics.activities import LoadConfig, load_at, peak_force, peak_time
+
+    cfg = LoadConfig(kind="walking")
+    t = np.round(np.arange(0.0, cfg.period + 1e-9, 0.01), 10)
+    force, angle = load_at(t, cfg)
+    signal = np.array(
+        list(zip(t, force, angle, strict=True)),
+        dtype=[("time", float), ("load", float), ("load_angle", float)],
+    )
+    res = simulate_fmu(
+        str(built.mechanics),
+        stop_time=cfg.period,
+        step_size=0.05,
+        output_interval=0.05,
+        input=signal,
+        output=["zone1.von_mises", "zone3.von_mises", "max_von_mises"],
+    )
+    assert res["time"][-1] == pytest.approx(cfg.period, abs=0.051)
+    vm1, vm3 = res["zone1.von_mises"], res["zone3.von_mises"]
+    assert np.isfinite(vm1).all() and np.isfinite(vm3).all()
+    assert 0.5 < vm1.max() < 182.0  # loaded, below cortical yield (MODEL.md)
+    # fmpy sets the input at the start of a step; the FMU solves at its end.
+    t_peak = res["time"][np.argmax(vm1)]
+    assert abs(t_peak - peak_time(cfg)) <= 0.1 + 1e-9
+    # the response follows the load: von Mises per newton nearly constant over the cycle
+    f_held = np.interp(res["time"] - 0.05, t, force)
+    loaded = f_held > 0.3 * peak_force(cfg)
+    ratio = vm1[loaded] / f_held[loaded]
+    assert ratio.std() / ratio.mean() < 0.2
