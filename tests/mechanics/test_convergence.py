@@ -1,11 +1,12 @@
-"""Small-strain limit: P2 convergence rates against the thick-walled cylinder (Lamé) solution.
+"""Small-strain limit: P2 convergence rates against the thick-walled cylinder (Lamé).
 
 The exact field u = (A + B / r^2) x solves linear elasticity without body force
 for r > 0. The domain is the straight-sided quadrilateral (1,0), (2,0), (0,2),
-(0,1) (no curved boundary, so no geometry error), meshes 16^2, 32^2, 64^2 cells: rollers on the two axes
-(where the exact solution has u_y = 0 resp. u_x = 0) and the exact traction
-sigma n on the two chords. The nonlinear solver runs at a tiny amplitude, where
-the neo-Hookean law is linear elasticity with (lam, mu) in plane strain and
+(0,1), so there is no geometry error; meshes of 16^2, 32^2, 64^2 cells with
+randomly shifted interior nodes. Rollers on the two axes (where the exact
+solution has u_y = 0 resp. u_x = 0) and the exact traction sigma n on the two
+chords. The nonlinear solver runs at a tiny amplitude, where the neo-Hookean
+law is linear elasticity with (lam, mu) in plane strain and
 (2 lam mu / (lam + 2 mu), mu) in plane stress.
 """
 
