@@ -278,7 +278,7 @@ def build_model_fmus(
 def build_fmus(
     scenario: str | Path | None,
     out_dir: Path,
-    overrides: Mapping[str, object] | None = None,
+    overrides=None,
     *,
     libpython: str | None = None,
 ) -> dict[str, Path]:
@@ -291,7 +291,7 @@ def build_fmus(
 
     from mechanics.geometry import load_geometry
 
-    sc = load_scenario(scenario, overrides or {})
+    sc = load_scenario(scenario, list(overrides)) if overrides else load_scenario(scenario)
     tmesh = load_geometry(sc.geometry)
     return build_model_fmus(
         tmesh,
