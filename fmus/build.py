@@ -287,9 +287,8 @@ def build_fmus(
     The geometry, mechanics and biology sections of the scenario define the model;
     the scenario text is stored in both FMUs.
     """
-    from orchestrator.scenario import load_scenario, scenario_to_toml
-
     from mechanics.geometry import load_geometry
+    from orchestrator.scenario import load_scenario, scenario_to_toml
 
     sc = load_scenario(scenario, list(overrides)) if overrides else load_scenario(scenario)
     tmesh = load_geometry(sc.geometry)
