@@ -128,3 +128,37 @@ def test_model_description_has_units_structure_and_capabilities(toy):
     assert iu == outputs
     assert all(v.find("Real").get("unit") for v in svs if v.find("Real") is not None)
     assert all(v.get("initial") == "calculated" for v in svs if v.get("causality") == "output")
+
+
+def test_fmu_env_command_prints_the_host_environment(capsys):
+    import argparse
+
+    from orchestrator.commands import fmu_env
+
+    p = argparse.ArgumentParser()
+    fmu_env.add_arguments(p)
+    assert fmu_env.run(p.parse_args(["--format", "json"])) == 0
+    import json
+
+    env = json.loads(capsys.readouterr().out)
+    assert set(env) == {"BONE_COSIM_LIBPYTHON", "LD_LIBRARY_PATH", "PYTHONHOME", "PYTHONPATH"}
+    assert "libpython" in env["BONE_COSIM_LIBPYTHON"]
+    assert fmu_env.run(p.parse_args([])) == 0
+    assert capsys.readouterr().out.startswith("export BONE_COSIM_LIBPYTHON=")
+
+
+def test_config_bridge_round_trips_and_substitutes_parameters():
+    import biology
+    from fmus import config_bridge
+    from mechanics.config import MechanicsConfig
+
+    trees = config_bridge.loads(config_bridge.dumps(m=MechanicsConfig(), b=biology.BiologyParams()))
+    assert config_bridge.from_tree(trees["m"]) == MechanicsConfig()
+    leaves = config_bridge.numeric_leaves(trees["m"])
+    assert leaves["materials.cortical.lam"] == 9230.0 and isinstance(leaves["newton.max_iter"], int)
+    changed = config_bridge.from_tree(
+        config_bridge.replace_leaves(trees["b"], {"c": 5.0, "integrator": "trapezoidal"})
+    )
+    assert changed.c == 5.0 and changed.integrator == "trapezoidal"
+    with pytest.raises(biology.BiologyError, match="rho_min"):
+        config_bridge.from_tree(config_bridge.replace_leaves(trees["b"], {"rho_min": 1e4}))
