@@ -1,0 +1,235 @@
+"""Scenarios: one TOML file that configures everything, read by everyone.
+
+A scenario composes the configuration dataclasses that each part owns:
+
+============  ===============================================  ==============
+TOML table    dataclass                                        owner
+============  ===============================================  ==============
+[geometry]    :class:`mechanics.geometry.GeometryConfig`       mechanics
+[mechanics]   :class:`mechanics.config.MechanicsConfig`        mechanics
+[biology]     :class:`biology.params.BiologyParams`            biology
+[loads]       :class:`mechanics.activities.LoadConfig`         mechanics
+[time]        :class:`orchestrator.coupling.TimeConfig`        orchestrator
+[coupling]    :class:`orchestrator.coupling.CouplingConfig`    orchestrator
+[output]      :class:`OutputConfig`                            orchestrator
+============  ===============================================  ==============
+
+plus top-level keys ``name``, ``description``, ``study`` (``"growth"``: the
+coupled density evolution of example 2; ``"activities"``: mechanics only over
+load cycles, example 1), ``variants`` (femurs to run, ``"hf"`` and/or ``"fp"``;
+``geometry.variant`` is then set per femur) and ``activities`` (load curves of
+an activities study).
+
+The CLI, the FMU builder, the master and the monolithic reference all take a
+:class:`Scenario`; no constant is typed twice. The bone exponent ``n`` and
+reference density ``rho_ref`` are given once, in ``[biology]``, and carried into
+every bone material of ``[mechanics.materials]`` (stating them differently
+there is an error).
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+from biology.params import BiologyParams
+from mechanics.activities import LoadConfig
+from mechanics.config import MechanicsConfig, NeoHookeanBone, default_materials
+from mechanics.geometry import GeometryConfig
+
+from .config_io import (
+    ConfigError,
+    apply_override,
+    from_mapping,
+    parse_override,
+    to_mapping,
+    toml_dumps,
+)
+from .coupling import CouplingConfig, TimeConfig
+
+__all__ = [
+    "ConfigError",
+    "OutputConfig",
+    "Scenario",
+    "load_scenario",
+    "scenario_from_mapping",
+    "scenario_to_toml",
+    "shipped_scenarios",
+]
+
+ACTIVITIES = ("walking", "stairs_up", "stairs_down")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutputConfig:
+    """What a run writes besides ``zones.csv``, ``coupling.csv`` and ``summary.json``.
+
+    Parameters
+    ----------
+    vtu
+        Write a ParaView time series (VTU files and a ``.pvd``) at the output times.
+    figures
+        Draw the figures (PNG) at the end of the run.
+    """
+
+    vtu: bool = True
+    figures: bool = True
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """A whole study: model, loads, time, coupling and outputs (see the module docstring)."""
+
+    name: str = "custom"
+    description: str = ""
+    study: Literal["growth", "activities"] = "growth"
+    variants: tuple[str, ...] = ("hf", "fp")
+    activities: tuple[str, ...] = ACTIVITIES
+    geometry: GeometryConfig = field(default_factory=lambda: GeometryConfig(homogeneous=True))
+    mechanics: MechanicsConfig = field(default_factory=MechanicsConfig)
+    biology: BiologyParams = field(default_factory=BiologyParams)
+    loads: LoadConfig = field(default_factory=LoadConfig)
+    time: TimeConfig = field(default_factory=lambda: TimeConfig(t_end=7.0, dt=0.05))
+    coupling: CouplingConfig = field(default_factory=CouplingConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    def __post_init__(self) -> None:
+        if self.study not in ("growth", "activities"):
+            raise ConfigError(f"study: {self.study!r} is not one of 'growth', 'activities'")
+        if not self.variants:
+            raise ConfigError("variants: at least one of 'hf', 'fp' is needed")
+        for v in self.variants:
+            if v not in ("hf", "fp"):
+                raise ConfigError(f"variants: {v!r} is not one of 'hf', 'fp'")
+        if len(set(self.variants)) != len(self.variants):
+            raise ConfigError(f"variants: {list(self.variants)} lists a femur twice")
+        for a in self.activities:
+            if a not in ACTIVITIES:
+                raise ConfigError(f"activities: {a!r} is not one of {', '.join(ACTIVITIES)}")
+        for region, mat in self.mechanics.materials.items():
+            if isinstance(mat, NeoHookeanBone) and (
+                mat.n != self.biology.n or mat.rho_ref != self.biology.rho_ref
+            ):
+                raise ConfigError(
+                    f"mechanics.materials.{region}: n = {mat.n}, rho_ref = {mat.rho_ref} differ "
+                    f"from biology.n = {self.biology.n}, biology.rho_ref = "
+                    f"{self.biology.rho_ref}; give them once, in [biology]"
+                )
+
+    def geometry_for(self, variant: str) -> GeometryConfig:
+        """The geometry of one femur of the study."""
+        return replace(self.geometry, variant=variant)
+
+    def loads_for(self, activity: str | None = None) -> LoadConfig:
+        """The load history of the study, or of one activity of an activities study."""
+        if activity is None:
+            return self.loads
+        return replace(self.loads, kind=activity)
+
+
+def _carry_bone_constants(data: dict[str, Any]) -> dict[str, Any]:
+    """Fill n and rho_ref of bone materials from [biology] where the file leaves them out."""
+    bio = data.get("biology", {})
+    mech = data.get("mechanics", {})
+    if not isinstance(bio, Mapping) or not isinstance(mech, Mapping):
+        return data  # from_mapping reports the wrong type
+    defaults = BiologyParams.__dataclass_fields__
+    n = bio.get("n", defaults["n"].default)
+    rho_ref = bio.get("rho_ref", defaults["rho_ref"].default)
+    given = mech.get("materials")
+    if given is None:
+        materials = {
+            k: {f: x for f, x in to_mapping(v).items() if f not in ("n", "rho_ref")}
+            for k, v in default_materials().items()
+        }
+    elif isinstance(given, Mapping):
+        materials = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in given.items()}
+    else:
+        return data
+    for mat in materials.values():
+        if isinstance(mat, dict) and "lam" in mat:  # a bone (neo-Hookean) material
+            mat.setdefault("n", n)
+            mat.setdefault("rho_ref", rho_ref)
+    return {**data, "mechanics": {**mech, "materials": materials}}
+
+
+def scenario_from_mapping(data: Mapping[str, Any]) -> Scenario:
+    """Build a :class:`Scenario` from plain data; errors name the key."""
+    return from_mapping(Scenario, _carry_bone_constants(dict(data)))
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios shipped in the package (``example1``, ``example2``, ...)."""
+    files = resources.files("orchestrator") / "scenarios"
+    return sorted(p.name[:-5] for p in files.iterdir() if p.name.endswith(".toml"))
+
+
+def _read_source(source: str | Path | None) -> tuple[dict[str, Any], str]:
+    if source is None:
+        source = "example2"
+    text_source = str(source)
+    path = Path(text_source)
+    if not text_source.endswith(".toml") and text_source in shipped_scenarios():
+        ref = resources.files("orchestrator") / "scenarios" / f"{text_source}.toml"
+        text, origin = ref.read_text(), f"shipped scenario {text_source!r}"
+    elif path.is_file():
+        text, origin = path.read_text(), str(path)
+    else:
+        raise ConfigError(
+            f"scenario {text_source!r}: no such file, and not a shipped scenario "
+            f"(shipped: {', '.join(shipped_scenarios())})"
+        )
+    try:
+        return tomllib.loads(text), origin
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"scenario {origin}: not valid TOML: {exc}") from exc
+
+
+def load_scenario(
+    source: str | Path | Mapping[str, Any] | None = None, overrides: Sequence[str] = ()
+) -> Scenario:
+    """Read a scenario and apply ``--set KEY=VALUE`` overrides.
+
+    Parameters
+    ----------
+    source
+        A TOML file, the name of a shipped scenario (``"example1"``, ``"example2"``),
+        a mapping, or None for ``example2``.
+    overrides
+        ``"dotted.key=value"`` strings; the value is read as TOML (``3``, ``1e-6``,
+        ``true``, ``[1, 2]``, ``"text"``) or else as a bare string.
+    """
+    if isinstance(source, Mapping):
+        data, origin = dict(source), "mapping"
+    else:
+        data, origin = _read_source(source)
+    data = _deep_copy(data)
+    for text in overrides:
+        path, value = parse_override(text)
+        apply_override(data, path, value)
+    try:
+        return scenario_from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"scenario {origin}: {exc}") from exc
+
+
+def _deep_copy(data: Any) -> Any:
+    if isinstance(data, Mapping):
+        return {k: _deep_copy(v) for k, v in data.items()}
+    if isinstance(data, list):
+        return [_deep_copy(v) for v in data]
+    return data
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """The complete scenario (every default written out) as TOML; reads back equal."""
+    return toml_dumps(to_mapping(scenario))
+
+
+def scenario_to_dict(scenario: Scenario) -> dict[str, Any]:
+    """The complete scenario as plain data (for ``summary.json``)."""
+    return to_mapping(scenario)
