@@ -344,11 +344,18 @@ class MechanicsSolver:
         )
 
     def _element_stiffness(self, A: np.ndarray) -> np.ndarray:
-        Aw = A * (self.dx * self.thickness)
-        B = np.einsum("ajbleq,tleq->ajbteq", Aw, self.dN, optimize=True)
-        ke = np.einsum("sjeq,ajbteq->sabte", self.dN, B, optimize=True)
-        # local index i = 2 s + a, j = 2 t + b  -> (s, a, t, b, E)
-        return np.ascontiguousarray(ke.transpose(0, 1, 3, 2, 4))
+        """Element matrices (12, 12, E), local index ``2 s + a``.
+
+        ``k_e = sum_q G^T (A dx t) G`` with the gradient operator
+        ``G[(a, J), (s, b)] = delta_ab dN_s/dX_J``, as batched 4x4 @ 4x12 matmuls.
+        """
+        n_el, Q = self.dx.shape
+        C = (A * (self.dx * self.thickness)).reshape(4, 4, n_el, Q).transpose(2, 3, 0, 1)
+        G = np.zeros((n_el, Q, 4, 12))
+        d = self.dN.transpose(2, 3, 1, 0)  # (E, Q, J, s)
+        G[:, :, 0:2, 0::2] = d
+        G[:, :, 2:4, 1::2] = d
+        return np.einsum("eqki,eqkj->ije", G, C @ G, optimize=True)
 
     # ------------------------------------------------------------------ hooks
     def external_force(self, load: float, angle_deg: float = -90.0) -> np.ndarray:
