@@ -41,11 +41,14 @@ from .geometry import FemurParameters, GeometryError, TaggedMesh
 
 #: Target element size h (mm) in the shaft, per mesh size; refined near the head, the
 #: neck, the osteotomy and the bone-implant interface by a size field.
-SIZE_H = {"coarse": 5.0, "medium": 3.0, "paper": 1.7}
+SIZE_H = {"coarse": 5.0, "medium": 3.0, "paper": 1.65}
 
 REGION_NAMES = ("cortical", "spongy", "stem", "head")
 BOUNDARY_NAMES = ("load", "fixed")
 ZONES = {"hf": ("zone1", "zone3"), "fp": ("zone2", "zone4")}
+#: Level (fraction of the length) of the line that splits the distal femur off, so that
+#: HF and FP have the same distal mesh.
+SPLIT_LEVEL = 0.30
 
 
 # --------------------------------------------------------------------------- contours
@@ -376,7 +379,7 @@ def _build_occ(variant: str, p: FemurParameters, h: float) -> dict[str, list[int
         k: occ.addRectangle(x0, y0, 0.0, x1 - x0, y1 - y0) for k, (x0, y0, x1, y1) in boxes.items()
     }
     # a line that splits the distal femur off, so that HF and FP mesh it identically
-    ys = 0.30 * p.length
+    ys = SPLIT_LEVEL * p.length
     split = occ.addLine(occ.addPoint(-100.0, ys, 0.0), occ.addPoint(100.0, ys, 0.0))
 
     parts: dict[str, list[tuple[int, int]]] = {
