@@ -36,7 +36,7 @@ class Response:
     P
         In-plane first Piola-Kirchhoff stress, (2, 2, ...).
     A
-        Consistent tangent dP/dF2D, (2, 2, 2, 2, ...).
+        Consistent tangent dP/dF2D, (2, 2, 2, 2, ...), or None if not requested.
     psi
         Strain energy density per reference volume, (...).
     lambda3
@@ -71,7 +71,7 @@ def inv2(F: np.ndarray, det: np.ndarray | None = None) -> np.ndarray:
     return out
 
 
-def _neo_hookean_3d(F, l3, lam, mu):
+def _neo_hookean_3d(F, l3, lam, mu, tangent=True):
     """In-plane/out-of-plane blocks of the 3D neo-Hookean P and A at diag(F, l3)."""
     J2 = det2(F)
     J = J2 * l3
@@ -81,6 +81,10 @@ def _neo_hookean_3d(F, l3, lam, mu):
     c = lam * lnJ - mu
     P = mu * F + c * FiT
     P33 = mu * l3 + c / l3
+    I1 = np.einsum("ab...,ab...->...", F, F) + l3**2
+    psi = 0.5 * lam * lnJ**2 + 0.5 * mu * (I1 - 3.0 - 2.0 * lnJ)
+    if not tangent:
+        return P, P33, None, None, None, None, psi, J
     A = (
         mu * np.einsum("ac,bd->abcd", _EYE, _EYE).reshape((2, 2, 2, 2) + (1,) * (F.ndim - 2))
         + lam * np.einsum("ab...,cd...->abcd...", FiT, FiT)
@@ -88,12 +92,10 @@ def _neo_hookean_3d(F, l3, lam, mu):
     )
     A_ab33 = lam * FiT / l3
     A_3333 = mu + (lam - c) / l3**2
-    I1 = np.einsum("ab...,ab...->...", F, F) + l3**2
-    psi = 0.5 * lam * lnJ**2 + 0.5 * mu * (I1 - 3.0 - 2.0 * lnJ)
     return P, P33, A, A_ab33, A_ab33, A_3333, psi, J
 
 
-def _svk_3d(F, l3, lam, mu):
+def _svk_3d(F, l3, lam, mu, tangent=True):
     """In-plane/out-of-plane blocks of the 3D SVK P and A at diag(F, l3)."""
     C = np.einsum("ka...,kb...->ab...", F, F)
     E = 0.5 * (C - _EYE.reshape((2, 2) + (1,) * (F.ndim - 2)))
@@ -105,6 +107,10 @@ def _svk_3d(F, l3, lam, mu):
     S33 = lam * trE + 2.0 * mu * E33
     P = np.einsum("ak...,kb...->ab...", F, S)
     P33 = l3 * S33
+    psi = 0.5 * lam * trE**2 + mu * (np.einsum("ab...,ab...->...", E, E) + E33**2)
+    J = det2(F) * l3
+    if not tangent:
+        return P, P33, None, None, None, None, psi, J
     b = np.einsum("aK...,cK...->ac...", F, F)
     A = (
         np.einsum("ac,bd...->abcd...", _EYE, S)
@@ -114,12 +120,12 @@ def _svk_3d(F, l3, lam, mu):
     )
     A_ab33 = lam * l3 * F
     A_3333 = S33 + (lam + 2.0 * mu) * l3**2
-    psi = 0.5 * lam * trE**2 + mu * (np.einsum("ab...,ab...->...", E, E) + E33**2)
-    J = det2(F) * l3
     return P, P33, A, A_ab33, A_ab33, A_3333, psi, J
 
 
 def _condense(P, P33, A, A_ab33, A_33cd, A_3333, psi, J, l3) -> Response:
+    if A is None:
+        return Response(P=P, A=None, psi=psi, lambda3=l3, P33=P33, J=J)
     A = A - np.einsum("ab...,cd...->abcd...", A_ab33, A_33cd) / A_3333
     return Response(P=P, A=A, psi=psi, lambda3=l3, P33=P33, J=J)
 
@@ -166,7 +172,12 @@ def svk_lambda3(F: np.ndarray, lam: np.ndarray | float, mu: np.ndarray | float) 
 
 
 def neo_hookean(
-    F: np.ndarray, lam: np.ndarray | float, mu: np.ndarray | float, hypothesis: str
+    F: np.ndarray,
+    lam: np.ndarray | float,
+    mu: np.ndarray | float,
+    hypothesis: str,
+    *,
+    tangent: bool = True,
 ) -> Response:
     """Compressible neo-Hookean response (without the density factor).
 
@@ -181,20 +192,27 @@ def neo_hookean(
         Lamé parameters, scalars or arrays broadcastable to ``F.shape[2:]``.
     hypothesis
         ``"plane_stress"`` or ``"plane_strain"``.
+    tangent
+        Compute the tangent ``A`` (else ``Response.A`` is None).
     """
     if hypothesis == "plane_strain":
         l3 = np.ones(F.shape[2:])
         with np.errstate(invalid="ignore", divide="ignore"):
-            P, P33, A, _, _, _, psi, J = _neo_hookean_3d(F, l3, lam, mu)
+            P, P33, A, _, _, _, psi, J = _neo_hookean_3d(F, l3, lam, mu, tangent)
         return Response(P=P, A=A, psi=psi, lambda3=l3, P33=P33, J=J)
     with np.errstate(invalid="ignore", divide="ignore"):
         l3 = neo_hookean_lambda3(det2(F), lam, mu)
-        out = _neo_hookean_3d(F, l3, lam, mu)
+        out = _neo_hookean_3d(F, l3, lam, mu, tangent)
     return _condense(*out, l3)
 
 
 def saint_venant_kirchhoff(
-    F: np.ndarray, lam: np.ndarray | float, mu: np.ndarray | float, hypothesis: str
+    F: np.ndarray,
+    lam: np.ndarray | float,
+    mu: np.ndarray | float,
+    hypothesis: str,
+    *,
+    tangent: bool = True,
 ) -> Response:
     """Saint Venant-Kirchhoff response, ``S = lam tr(E) I + 2 mu E``, ``P = F S``.
 
@@ -202,9 +220,9 @@ def saint_venant_kirchhoff(
     """
     if hypothesis == "plane_strain":
         l3 = np.ones(F.shape[2:])
-        P, P33, A, _, _, _, psi, J = _svk_3d(F, l3, lam, mu)
+        P, P33, A, _, _, _, psi, J = _svk_3d(F, l3, lam, mu, tangent)
         return Response(P=P, A=A, psi=psi, lambda3=l3, P33=P33, J=J)
     l3 = svk_lambda3(F, lam, mu)
     with np.errstate(invalid="ignore"):
-        out = _svk_3d(F, l3, lam, mu)
+        out = _svk_3d(F, l3, lam, mu, tangent)
     return _condense(*out, l3)

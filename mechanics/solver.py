@@ -306,10 +306,10 @@ class MechanicsSolver:
         w = (rq / self._rho_ref_bone) ** self._n_bone
         return w, self._n_bone * w / rq
 
-    def _responses(self, F: np.ndarray) -> list[tuple[np.ndarray, Response]]:
+    def _responses(self, F: np.ndarray, tangent: bool = False) -> list[tuple[np.ndarray, Response]]:
         out = []
         for law, el, lam, mu in self._groups:
-            out.append((el, law(F[:, :, el], lam, mu, self.hypothesis)))
+            out.append((el, law(F[:, :, el], lam, mu, self.hypothesis, tangent=tangent)))
         return out
 
     def _stress(self, u: np.ndarray, rho: np.ndarray, tangent: bool):
@@ -319,7 +319,7 @@ class MechanicsSolver:
         P = np.empty((2, 2, n_el, self.n_qp))
         A = np.empty((2, 2, 2, 2, n_el, self.n_qp)) if tangent else None
         bad = False
-        for el, r in self._responses(F):
+        for el, r in self._responses(F, tangent):
             P[:, :, el] = r.P
             if tangent:
                 A[:, :, :, :, el] = r.A
@@ -422,7 +422,7 @@ class MechanicsSolver:
 
     def _bone_response(self, F_bone: np.ndarray) -> Response:
         lam, mu = self._lam_bone, self._mu_bone
-        r = neo_hookean(F_bone, lam, mu, self.hypothesis)
+        r = neo_hookean(F_bone, lam, mu, self.hypothesis, tangent=False)
         if not (np.all(r.J > 0) and np.all(np.isfinite(r.lambda3))):
             raise ValueError("inadmissible displacement: J <= 0 at some bone quadrature point")
         return r
