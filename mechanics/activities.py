@@ -311,8 +311,8 @@ def read_load_csv(path: str | Path) -> LoadTable:
     if bad.size:
         k = int(bad[0]) + 1
         raise LoadCurveError(
-            f"{where}, line {rows[k][0]}: time {t[k]!r} is not greater than the previous "
-            f"time {t[k - 1]!r} (time must increase strictly)"
+            f"{where}, line {rows[k][0]}: time {float(t[k])!r} is not greater than the previous "
+            f"time {float(t[k - 1])!r} (time must increase strictly)"
         )
     if None not in (jx, jy, jz):
         fx, fy, fz = data[:, jx], data[:, jy], data[:, jz]
