@@ -171,6 +171,10 @@ class CouplingConfig:
         IQN-ILS: number of past steps whose columns are reused.
     filter_eps
         IQN-ILS QR filter threshold.
+    extrapolation
+        Initial guess of the fixed-point variable in a step: 0 = the value at
+        the end of the previous step; 1 = linear extrapolation
+        ``2 x_n - x_{n-1}`` (clipped to the bounds; iterative mode).
     min_macro_step
         Smallest macro step of retries after a discard; ``None`` means dt/64.
     divergence_factor
@@ -196,6 +200,7 @@ class CouplingConfig:
     omega: float = 0.5
     reuse: int = 0
     filter_eps: float = 1e-10
+    extrapolation: int = 0
     min_macro_step: float | None = None
     divergence_factor: float = 1e3
     divergence_window: int = 10
@@ -238,6 +243,10 @@ class CouplingConfig:
             raise CouplingConfigError(f"coupling reuse={self.reuse!r} must be an integer >= 0")
         if not (0.0 < self.filter_eps < 1.0):
             raise CouplingConfigError(f"coupling filter_eps={self.filter_eps!r} not in (0, 1)")
+        if self.extrapolation not in (0, 1):
+            raise CouplingConfigError(
+                f"coupling extrapolation={self.extrapolation!r} is not 0 or 1"
+            )
         if self.min_macro_step is not None and not (self.min_macro_step > 0):
             raise CouplingConfigError(
                 f"coupling min_macro_step={self.min_macro_step!r} must be > 0"
@@ -414,6 +423,8 @@ class _Master:
         else:
             self.acc.set_bounds(plo, phi)
         self.monitor = ConvergenceMonitor(cfg.measures, cfg.combine)
+        self._x_prev: np.ndarray | None = None
+        self._h_prev = 0.0
 
     # one pass of the participants ---------------------------------------------------------
     def _mech(self, timer: _Timer, t: float, H: float, rho: np.ndarray) -> np.ndarray:
@@ -456,6 +467,10 @@ class _Master:
             x = self.rho.copy()
         else:
             x = self.psi.copy()
+        if iterative and cfg.extrapolation == 1 and self._x_prev is not None:
+            if self._x_prev.shape == x.shape and self._h_prev:
+                x = self.acc._clip(x + (H / self._h_prev) * (x - self._x_prev))
+        x_start = np.concatenate([self.rho, self.psi])
         prev_rho, prev_psi = self.rho.copy(), self.psi.copy()
         measures: dict[str, list[float]] = {m.label: [] for m in cfg.measures}
         rnorms: list[float] = []
@@ -518,6 +533,13 @@ class _Master:
             x = self.acc.update(x, x_out)
             omegas.append(self.acc.omega)
         self.acc.end_step(status == "converged")
+        if not gs:
+            self._x_prev = x_start
+        elif mf:
+            self._x_prev = x_start[:n]
+        else:
+            self._x_prev = x_start[n:]
+        self._h_prev = H
         self.rho, self.psi = rho, psi
         self.extra = {
             k2: np.asarray(v) for k2, v in self._last_mech_out.items() if k2 not in ("psi",)

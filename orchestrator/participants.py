@@ -105,6 +105,12 @@ class MechanicsParticipant:
         with ``load(t + H)`` (backward Euler in the load).
     rho0
         Initial density (N,), also the density of the initial state.
+    warm_start
+        Initial guess of each Newton solve: ``"latest"`` (the last solution
+        computed, also across a rollback: fewer Newton iterations inside a
+        coupling loop; the result differs only within the Newton tolerance) or
+        ``"state"`` (the displacement of the current state, exactly what an FMU
+        rolled back by FMU state does).
     """
 
     inputs = ("rho",)
@@ -116,14 +122,21 @@ class MechanicsParticipant:
         load: Callable[[float], tuple[float, float]],
         rho0: np.ndarray,
         name: str = "mechanics",
+        warm_start: str = "latest",
     ) -> None:
+        if warm_start not in ("latest", "state"):
+            raise ParticipantConfigError(
+                f"warm_start={warm_start!r} is not one of 'latest', 'state'"
+            )
         self.name = name
+        self.warm_start = warm_start
         self.solver = solver
         self.load = load
         self.n = int(solver.n_coupling)
         self.rho = np.array(rho0, dtype=float)
         self.u = np.zeros(int(solver.n_dofs))
         self.psi = np.asarray(solver.psi_nodal(self.u), dtype=float)
+        self._latest = self.u
         self.bounds = {"psi": (0.0, np.inf)}
         self.last_newton: Any = None
 
@@ -133,7 +146,8 @@ class MechanicsParticipant:
     def do_step(self, t: float, H: float) -> None:  # noqa: D102
         force, angle = self.load(t + H)
         try:
-            sol = self.solver.solve(self.rho, force, angle_deg=angle, u0=self.u)
+            u0 = self._latest if self.warm_start == "latest" else self.u
+            sol = self.solver.solve(self.rho, force, angle_deg=angle, u0=u0)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
             raise StepDiscarded(f"{self.name}: solve at t={t + H:g} failed: {exc}") from exc
         self.last_newton = sol.newton
@@ -142,6 +156,7 @@ class MechanicsParticipant:
                 f"{self.name}: Newton did not converge at t={t + H:g}: {sol.newton.message}"
             )
         self.u = np.asarray(sol.u, dtype=float)
+        self._latest = self.u
         self.psi = np.asarray(self.solver.psi_nodal(self.u), dtype=float)
 
     def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102

@@ -60,7 +60,7 @@ def test_iterative_run_through_fmus_equals_in_process(model):
     solver, paths = model
     cfg = tight(1e-10, acceleration="iqn_ils")
     rf = fmu_run(paths, cfg, TIME)
-    ri = run(solver, cfg)
+    ri = run(solver, cfg, warm_start="state")  # what an FMU rolled back by state does
     # every step rolled the FMUs back by FMU state several times
     assert min(s.iterations for s in rf.steps[1:]) >= 3
     assert rf.iterations.tolist() == ri.iterations.tolist()

@@ -59,9 +59,9 @@ def tight(tol=1e-10, **kw):
     )
 
 
-def run(solver, cfg, time=TIME, reference=None):
+def run(solver, cfg, time=TIME, reference=None, warm_start="latest"):
     rho0 = np.full(solver.n_coupling, RHO_REF)
-    M = MechanicsParticipant(solver, load, rho0)
+    M = MechanicsParticipant(solver, load, rho0, warm_start=warm_start)
     B = BiologyParticipant(PARAMS, rho0)
     return run_coupled(
         M,
