@@ -41,7 +41,7 @@ from .geometry import FemurParameters, GeometryError, TaggedMesh
 
 #: Target element size h (mm) in the shaft, per mesh size; refined near the head, the
 #: neck, the osteotomy and the bone-implant interface by a size field.
-SIZE_H = {"coarse": 5.0, "medium": 3.0, "paper": 1.65}
+SIZE_H = {"coarse": 5.0, "medium": 3.0, "paper": 1.75}
 
 REGION_NAMES = ("cortical", "spongy", "stem", "head")
 BOUNDARY_NAMES = ("load", "fixed")
@@ -134,9 +134,9 @@ def landmarks(p: FemurParameters) -> Landmarks:
         (16.0 * sx, 130.0 * sy),
         (13.6 * sx, 165.0 * sy),
         (13.0 * sx, 210.0 * sy),
-        (13.3 * sx, 255.0 * sy),
-        (14.2 * sx, 290.0 * sy),
-        (16.0 * sx, 320.0 * sy + 0.0),
+        (13.6 * sx, 255.0 * sy),
+        (14.7 * sx, 290.0 * sy),
+        (16.6 * sx, 320.0 * sy),
         (19.5 * sx, top + 348.0),
         (24.0 * sx, top + 372.0),
         (27.5 * sx, top + 395.0),
@@ -165,8 +165,8 @@ def landmarks(p: FemurParameters) -> Landmarks:
         (-26.0 * sx, top + 360.0),
         (-22.5 * sx, top + 352.0),
         (-17.0 * sx, top + 337.0),
-        (-14.6 * sx, 300.0 * sy),
-        (-13.6 * sx, 255.0 * sy),
+        (-15.2 * sx, 300.0 * sy),
+        (-13.9 * sx, 255.0 * sy),
         (-13.0 * sx, 210.0 * sy),
         (-14.0 * sx, 165.0 * sy),
         (-15.8 * sx, 130.0 * sy),
@@ -215,14 +215,16 @@ def cortical_thickness(p: FemurParameters, xy: np.ndarray) -> np.ndarray:
     L = p.length
     t_end, t_sh = p.end_cortex, p.shaft_cortex
     y = xy[:, 1] / L
-    lev = np.array([0.0, 0.12, 0.22, 0.30, 0.38, 0.48, 0.55, 0.60, 0.70, 0.78, 0.84, 0.90, 1.0])
+    lev = np.array(
+        [0.0, 0.12, 0.22, 0.30, 0.38, 0.48, 0.53, 0.58, 0.62, 0.70, 0.78, 0.84, 0.90, 1.0]
+    )
     t_med = np.array(
-        [t_end, t_end, 0.45 * t_sh, 0.9 * t_sh, t_sh, t_sh, 0.85 * t_sh, 0.65 * t_sh,
-         0.6 * t_sh, 0.55 * t_sh, 0.55 * t_sh, 1.3 * t_end, t_end]
+        [t_end, t_end, 0.45 * t_sh, 0.9 * t_sh, t_sh, t_sh, 0.9 * t_sh, 0.67 * t_sh,
+         0.63 * t_sh, 0.6 * t_sh, 0.55 * t_sh, 0.55 * t_sh, 1.3 * t_end, t_end]
     )  # fmt: skip
     t_lat = np.array(
-        [t_end, t_end, 0.45 * t_sh, 0.9 * t_sh, t_sh, t_sh, 0.85 * t_sh, 0.65 * t_sh,
-         0.6 * t_sh, 0.5 * t_sh, 0.3 * t_sh, t_end, t_end]
+        [t_end, t_end, 0.45 * t_sh, 0.9 * t_sh, t_sh, t_sh, 0.9 * t_sh, 0.67 * t_sh,
+         0.63 * t_sh, 0.6 * t_sh, 0.5 * t_sh, 0.3 * t_sh, t_end, t_end]
     )  # fmt: skip
     tm = np.interp(y, lev, t_med)
     tl = np.interp(y, lev, t_lat)
@@ -254,6 +256,13 @@ def contours(p: FemurParameters, n: int = 1600) -> dict[str, np.ndarray]:
     ker = np.ones(2 * k + 1) / (2 * k + 1)
     t = np.convolve(np.concatenate([t[-k:], t, t[:k]]), ker, mode="valid")
     inner = outer + t[:, None] * nin
+    # smooth the offset curve (removes the cusps of offsets in concave parts, e.g. at
+    # the lesser trochanter); a periodic moving average over about 10 mm
+    m = 7
+    ker = np.ones(2 * m + 1) / (2 * m + 1)
+    inner = np.column_stack(
+        [np.convolve(np.concatenate([v[-m:], v, v[:m]]), ker, mode="valid") for v in inner.T]
+    )
     inner = _clear_stem(p, lm, inner)
     distal = outer[i0 : i1 + 1]
     body = np.vstack([outer[i1:], outer[: i0 + 1]])
@@ -490,8 +499,8 @@ def _size_field(variant: str, p: FemurParameters, h: float, groups: dict[str, li
     """Set the element size field.
 
     ``h`` in the shaft; ``h/2`` in the proximal femur (head, neck, trochanters, down to
-    below the lesser trochanter); ``h/3`` near the bone-implant interface and the
-    implant's head-neck junction (FP).
+    below the lesser trochanter); ``0.6 h`` at the condyles (thin shell, notch);
+    ``h/3`` near the bone-implant interface and the implant's head-neck junction (FP).
     """
     import gmsh
 
@@ -506,7 +515,16 @@ def _size_field(variant: str, p: FemurParameters, h: float, groups: dict[str, li
     f.setNumber(box, "YMin", y_lt)
     f.setNumber(box, "YMax", 1000.0)
     f.setNumber(box, "Thickness", 40.0)
-    fields = [box]
+    # the thin shell of the condyles and the intercondylar notch
+    dbox = f.add("Box")
+    f.setNumber(dbox, "VIn", 0.6 * h)
+    f.setNumber(dbox, "VOut", h)
+    f.setNumber(dbox, "XMin", -200.0)
+    f.setNumber(dbox, "XMax", 200.0)
+    f.setNumber(dbox, "YMin", -100.0)
+    f.setNumber(dbox, "YMax", 0.06 * p.length)
+    f.setNumber(dbox, "Thickness", 20.0)
+    fields = [box, dbox]
     if variant == "fp":
         curves = set()
         for reg in ("stem", "head"):

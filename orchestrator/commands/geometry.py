@@ -74,9 +74,11 @@ def plot_femurs(tmeshes: Sequence, titles: Sequence[str], path: str | Path, *, z
         for i in range(rows):
             ax = axes[i, j]
             for name, idx in tm.regions.items():
+                # full view: colours only (edges would hide them); zoom: the mesh
                 pc = PolyCollection(
-                    tri[idx], facecolor=REGION_COLORS.get(name, "0.7"), edgecolor="0.35",
-                    linewidth=0.08 if i == 0 else 0.15,
+                    tri[idx], facecolor=REGION_COLORS.get(name, "0.7"),
+                    edgecolor=REGION_COLORS.get(name, "0.7") if i == 0 else "0.3",
+                    linewidth=0.3 if i == 0 else 0.15,
                 )  # fmt: skip
                 ax.add_collection(pc)
                 handles[name] = Patch(facecolor=REGION_COLORS.get(name, "0.7"), label=name)
