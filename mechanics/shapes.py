@@ -122,23 +122,19 @@ def quadrilateral(
     shape = np.array([(1 - s) * (1 - t), s * (1 - t), s * t, (1 - s) * t])
     p = c.T @ shape
     mesh = skfem.MeshTri(p, ref.t)
-    bfac = ref.boundary_facets()
+    # Same connectivity, so the facets of ``mesh`` are those of ``ref``: classify
+    # the boundary facets by their midpoints in the reference square.
     ref_mid = ref.p[:, ref.facets].mean(axis=1)
-    tol = 1e-9
+    phys_mid = mesh.p[:, mesh.facets].mean(axis=1)
 
     def side(k: int, v: float) -> Predicate:
-        # Map a physical facet midpoint back via facet index identity with ref.
-        key = np.zeros(ref.facets.shape[1], dtype=bool)
-        key[bfac] = np.abs(ref_mid[k, bfac] - v) < tol
-        mids_phys = mesh.p[:, mesh.facets[:, key]].mean(axis=1)
+        on = phys_mid[:, np.abs(ref_mid[k] - v) < 1e-9]
+        scale = 1e-9 * max(np.abs(c).max(), 1.0)
 
         def pred(m: np.ndarray) -> np.ndarray:
-            d = np.abs(m[:, :, None] - mids_phys[:, None, :]).sum(axis=0)
-            return (
-                d.min(axis=1) < 1e-9 * np.abs(c).max()
-                if mids_phys.size
-                else np.zeros(m.shape[1], dtype=bool)
-            )
+            if on.size == 0:
+                return np.zeros(m.shape[1], dtype=bool)
+            return np.abs(m[:, :, None] - on[:, None, :]).sum(axis=0).min(axis=1) < scale
 
         return pred
 

@@ -565,16 +565,15 @@ class MechanicsSolver:
         n_el, Q = F.shape[2], self.n_qp
         P, _ = self._stress_or_raise(u, rho, False)
         l3 = np.empty((n_el, Q))
+        P33 = np.empty((n_el, Q))
         psi = np.full((n_el, Q), np.nan)
         for el, r in self._responses(F):
             l3[el] = r.lambda3
+            P33[el] = r.P33
         sig = np.zeros((3, 3, n_el, Q))
         J = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * l3
         sig[:2, :2] = np.einsum("aJeq,bJeq->abeq", P, F) / J
         if self.hypothesis == "plane_strain":
-            P33 = np.empty((n_el, Q))
-            for el, r in self._responses(F):
-                P33[el] = r.P33
             if self.bone_elements.size:
                 P33[self.bone_elements] *= self._density_factor(rho)[0]
             sig[2, 2] = P33 * l3 / J
