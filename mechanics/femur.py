@@ -23,7 +23,7 @@ Frame and parameters: :mod:`mechanics.geometry`. gmsh is imported lazily inside 
 functions that need it (the PyPI wheel loads libGLU, libGL and libX11 at import).
 
 The bone contour is a closed periodic cubic spline through anatomical landmarks
-(:func:`outline_landmarks`); the endosteal contour is its inward offset by a cortical
+(:func:`landmarks`); the endosteal contour is its inward offset by a cortical
 thickness that depends on the level (:func:`cortical_thickness`). Both are handed to
 gmsh as interpolating B-splines through sampled points.
 """

@@ -178,8 +178,9 @@ class GeometryConfig:
         ``"hf"`` healthy femur (cortical, spongy; zones 1 and 3) or ``"fp"`` femur with
         prosthesis (cortical, spongy, stem, head; zones 2 and 4).
     size
-        ``"coarse"`` (about 3-4k triangles), ``"medium"`` (about 10-13k) or ``"paper"``
-        (about 30k triangles per femur, >= 118k P2 displacement DOF for HF + FP).
+        ``"coarse"`` (h = 5 mm: about 4k triangles HF, 5.6k FP), ``"medium"`` (h = 3 mm:
+        10.7k / 14.3k) or ``"paper"`` (h = 1.75 mm: 30.6k / 40.4k triangles, 124k / 164k
+        P2 displacement DOF, each above the paper's 27712 elements and 118914 DOF).
     homogeneous
         Relabel ``cortical`` and ``spongy`` as one region ``bone`` (growth example);
         same mesh, same zones.
