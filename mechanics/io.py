@@ -135,7 +135,8 @@ def read_mesh(
     remap[used] = np.arange(used.size)
     p = pts[used, :2].T.copy()
     t = remap[t_orig]
-    mesh = skfem.MeshTri(p, t)  # orientation is irrelevant (scikit-fem sorts t, uses |det J|)
+    # Orientation is irrelevant (scikit-fem sorts t and uses |det J|).
+    mesh = skfem.MeshTri(np.ascontiguousarray(p), np.ascontiguousarray(t))
 
     regions: dict[str, np.ndarray] = {}
     zones: dict[str, np.ndarray] = {}

@@ -73,3 +73,13 @@ def test_zone_node_weights_integrate_zone_area():
         area = s.dx[el].sum()
         assert s.zone_node_weights[z].sum() == pytest.approx(area, rel=1e-12)
         assert np.all(s.zone_node_weights[z] >= 0)
+
+
+def test_density_interpolation_is_exact_for_linear_fields():
+    s = mixed_solver()
+    x, y = s.mesh.p[:, s.coupling_nodes]
+    rho = 700.0 + 30.0 * x - 55.0 * y
+    xq = s.sbasis.global_coordinates()  # (2, E, Q)
+    be = s.bone_elements
+    expected = 700.0 + 30.0 * xq[0][be] - 55.0 * xq[1][be]
+    assert np.allclose(s.p1.to_quadrature(rho), expected, rtol=1e-13)
