@@ -280,23 +280,45 @@ def build_fmus(
     out_dir: Path,
     overrides=None,
     *,
+    variant: str | None = None,
     libpython: str | None = None,
-) -> dict[str, Path]:
-    """Build both FMUs for a scenario (file or name; None: the default scenario).
+) -> dict[str, dict[str, Path]]:
+    """Build both FMUs for each femur of a scenario (file or shipped name; None: default).
 
-    The geometry, mechanics and biology sections of the scenario define the model;
-    the scenario text is stored in both FMUs.
+    Parameters
+    ----------
+    scenario, overrides
+        As :func:`orchestrator.scenario.load_scenario` (``"dotted.key=value"`` strings).
+    out_dir
+        Output directory. With one variant (``variant`` given, or a scenario with one
+        entry in ``variants``) the FMUs are written there; with several, into
+        ``out_dir/<variant>/``.
+    variant
+        Build only this femur (``"hf"`` or ``"fp"``).
+
+    Returns
+    -------
+    dict
+        variant -> ``{"Mechanics": path, "Biology": path}``.
     """
+    from dataclasses import replace
+
     from mechanics.geometry import load_geometry
     from orchestrator.scenario import load_scenario, scenario_to_toml
 
     sc = load_scenario(scenario, list(overrides)) if overrides else load_scenario(scenario)
-    tmesh = load_geometry(sc.geometry)
-    return build_model_fmus(
-        tmesh,
-        sc.mechanics,
-        sc.biology,
-        out_dir,
-        scenario_toml=scenario_to_toml(sc),
-        libpython=libpython,
-    )
+    variants = (variant,) if variant else tuple(sc.variants) or (sc.geometry.variant,)
+    out_dir = Path(out_dir)
+    built: dict[str, dict[str, Path]] = {}
+    for v in variants:
+        one = replace(sc, variants=(v,), geometry=replace(sc.geometry, variant=v))
+        tmesh = load_geometry(one.geometry)
+        built[v] = build_model_fmus(
+            tmesh,
+            one.mechanics,
+            one.biology,
+            out_dir if len(variants) == 1 else out_dir / v,
+            scenario_toml=scenario_to_toml(one),
+            libpython=libpython,
+        )
+    return built

@@ -24,6 +24,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", type=Path, default=Path("."), help="output directory (default: .)")
     parser.add_argument(
+        "--variant",
+        choices=("hf", "fp"),
+        default=None,
+        help="build only this femur (default: every variant of the scenario; with "
+        "several, each goes to OUT/<variant>/)",
+    )
+    parser.add_argument(
         "--set",
         dest="overrides",
         action="append",
@@ -42,11 +49,12 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:  # pragma: no cover - broken installation
         raise CLIError(f"cannot import the FMU builder: {exc}") from None
     try:
-        paths = build_fmus(args.scenario, args.out, args.overrides)
+        built = build_fmus(args.scenario, args.out, args.overrides, variant=args.variant)
     except ModuleNotFoundError as exc:
         raise CLIError(f"missing module {exc.name!r} needed to build the FMUs") from None
     except (BuildError, ValueError, OSError) as exc:
         raise CLIError(str(exc)) from None
-    for name, path in paths.items():
-        print(f"{name}: {path}")
+    for variant, paths in built.items():
+        for name, path in paths.items():
+            print(f"{variant} {name}: {path}")
     return 0

@@ -261,3 +261,35 @@ def test_simulate_mechanics_alone_with_the_walking_load_as_input(built):
     loaded = f_held > 0.3 * peak_force(cfg)
     ratio = vm1[loaded] / f_held[loaded]
     assert ratio.std() / ratio.mean() < 0.2
+
+
+# ---------------------------------------------------------------- build command
+def test_build_fmus_command_builds_a_scenario_variant(tmp_path):
+    import argparse
+    import zipfile
+
+    from fmpy import simulate_fmu
+    from fmpy.validation import validate_fmu
+
+    from orchestrator.cli import CLIError
+    from orchestrator.commands import build_fmus
+
+    p = argparse.ArgumentParser()
+    build_fmus.add_arguments(p)
+    args = p.parse_args(["example2", "--out", str(tmp_path), "--variant", "fp"])
+    assert build_fmus.run(args) == 0
+    mech = tmp_path / "Mechanics.fmu"
+    assert validate_fmu(str(mech)) == [] and (tmp_path / "Biology.fmu").is_file()
+    with zipfile.ZipFile(mech) as z:
+        toml = z.read("resources/model/scenario.toml").decode()
+        assert 'variant = "fp"' in toml
+    res = simulate_fmu(
+        str(mech),
+        stop_time=0.05,
+        step_size=0.05,
+        start_values={"load": 1000.0},
+        output=["zone2.von_mises", "zone4.von_mises"],
+    )
+    assert res["zone4.von_mises"][-1] > 0.0
+    with pytest.raises(CLIError, match="no-such-scenario"):
+        build_fmus.run(p.parse_args(["no-such-scenario", "--out", str(tmp_path)]))
