@@ -144,7 +144,7 @@ class IQNILS(Acceleration):
     """
 
     def __init__(
-        self, omega: float, reuse: int = 0, filter_eps: float = 1e-10, max_columns: int = 100
+        self, omega: float, reuse: int = 0, filter_eps: float = 1e-1, max_columns: int = 100
     ) -> None:
         super().__init__()
         self._omega0 = float(omega)
@@ -256,7 +256,7 @@ def _filtered_least_squares(
 
 
 def make_acceleration(
-    kind: str, omega: float = 0.5, reuse: int = 0, filter_eps: float = 1e-10
+    kind: str, omega: float = 0.5, reuse: int = 0, filter_eps: float = 1e-1
 ) -> Acceleration:
     """Build the acceleration ``kind``: ``none``, ``constant``, ``aitken`` or ``iqn_ils``."""
     if kind == "none":

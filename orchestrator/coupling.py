@@ -170,7 +170,11 @@ class CouplingConfig:
     reuse
         IQN-ILS: number of past steps whose columns are reused.
     filter_eps
-        IQN-ILS QR filter threshold.
+        IQN-ILS QR filter threshold (relative, like preCICE's QR2 filter): a
+        column whose part orthogonal to the newer ones is below ``filter_eps``
+        times its norm is dropped. Default 0.1: on the test rectangle it gave the
+        fewest iterations with and without reuse (1e-2 and 1e-3 keep nearly
+        dependent columns and with reuse can stall).
     extrapolation
         Initial guess of the fixed-point variable in a step: 0 = the value at
         the end of the previous step; 1 = linear extrapolation
@@ -199,7 +203,7 @@ class CouplingConfig:
     acceleration: str = "iqn_ils"
     omega: float = 0.5
     reuse: int = 0
-    filter_eps: float = 1e-10
+    filter_eps: float = 1e-1
     extrapolation: int = 0
     min_macro_step: float | None = None
     divergence_factor: float = 1e3

@@ -171,3 +171,43 @@ def test_zone_series_and_output_fields_are_recorded(solver):
     assert res.zone_series["zone1.rho"][-1] > res.zone_series["zone2.rho"][-1]
     assert res.output_times == [0.5, 1.0]
     assert res.fields["u"][1].shape == (solver.n_dofs,)
+
+
+def test_over_relaxation_is_detected_and_reported_as_divergence(solver):
+    from orchestrator.coupling import DivergenceError
+
+    with pytest.raises(DivergenceError, match="diverged.*omega=1.95") as ei:
+        run(solver, tight(acceleration="constant", omega=1.95))
+    assert ei.value.result is not None  # the partial record comes with the error
+
+
+class Watching(MechanicsParticipant):
+    """Records the density every mechanics solve receives."""
+
+    seen: list
+
+    def set_inputs(self, values):
+        self.seen.append(np.array(values["rho"]))
+        super().set_inputs(values)
+
+
+@pytest.mark.parametrize("acc", ["aitken", "iqn_ils"])
+def test_accelerated_density_respects_the_bounds(solver, acc):
+    # narrow bounds that both become active (unbounded, rho would span ~180..1060)
+    params = biology.BiologyParams(c=1e6, rho_min=400.0, rho_max=1000.0)
+    rho0 = np.full(solver.n_coupling, RHO_REF)
+    M = Watching(solver, load, rho0)
+    M.seen = []
+    B = BiologyParticipant(params, rho0)
+    res = run_coupled(M, B, TimeConfig(t_end=0.5, dt=0.1), tight(1e-8, acceleration=acc), rho0=rho0)
+    seen = np.array(M.seen)
+    assert seen.min() >= params.rho_min and seen.max() <= params.rho_max
+    assert np.isclose(res.final["rho"].min(), params.rho_min)  # bounds active
+    assert np.isclose(res.final["rho"].max(), params.rho_max)
+    assert all(s.status == "converged" for s in res.steps)
+
+
+def test_linear_extrapolation_reduces_iterations(solver):
+    base = run(solver, tight(1e-8, acceleration="iqn_ils")).mean_iterations
+    extra = run(solver, tight(1e-8, acceleration="iqn_ils", extrapolation=1)).mean_iterations
+    assert extra < base, (extra, base)

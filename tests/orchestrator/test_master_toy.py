@@ -306,7 +306,7 @@ def test_iqn_solves_a_linear_fixed_point_in_n_plus_one_iterations_and_respects_b
     n = 6
     A = 0.9 * rng.standard_normal((n, n)) / np.sqrt(n)
     b = rng.standard_normal(n)
-    acc = IQNILS(omega=0.1)
+    acc = IQNILS(omega=0.1, filter_eps=1e-12)
     acc.start_step()
     x = np.zeros(n)
     k = 0

@@ -1,0 +1,95 @@
+"""Converged Gauss-Seidel + IQN-ILS against the monolithic Newton: same model, same steps.
+
+Model: growth example on the shipped coarse femur (homogeneous bone, HF by default),
+stepwise head load, backward Euler biology with the default rate constant, t in
+[0, T] with dt = 0.05. Reports wall time of both, their ratio, mean coupling
+iterations per step, mean monolithic Newton iterations and the largest density
+difference between the two.
+
+Usage: python benchmarks/bench_coupling.py [--variant hf|fp] [--t-end 1.0] [--dt 0.05]
+       [--tol 1e-6] [--reuse 8]
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+import numpy as np
+
+import biology
+from mechanics.activities import LoadConfig, load_at
+from mechanics.config import MechanicsConfig
+from mechanics.geometry import GeometryConfig, load_geometry
+from mechanics.solver import MechanicsSolver
+from orchestrator.convergence import ConvergenceMeasure
+from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
+from orchestrator.monolithic import MonolithicConfig, MonolithicSolver, run_monolithic
+from orchestrator.participants import BiologyParticipant, MechanicsParticipant
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="hf", choices=("hf", "fp"))
+    ap.add_argument("--t-end", type=float, default=1.0)
+    ap.add_argument("--dt", type=float, default=0.05)
+    ap.add_argument("--tol", type=float, default=1e-6)
+    ap.add_argument("--reuse", type=int, default=8)
+    ap.add_argument("--c", type=float, default=biology.DEFAULT_C)
+    a = ap.parse_args(argv)
+
+    tmesh = load_geometry(GeometryConfig(variant=a.variant, size="coarse", homogeneous=True))
+    solver = MechanicsSolver(tmesh, MechanicsConfig())
+    params = biology.BiologyParams(c=a.c)
+    lc = LoadConfig(kind="growth")
+
+    def load(t):
+        return load_at(t, lc)
+
+    rho0 = np.full(solver.n_coupling, params.rho_ref)
+    tc = TimeConfig(t_end=a.t_end, dt=a.dt)
+    cfg = CouplingConfig(
+        scheme="gauss_seidel",
+        mode="iterative",
+        acceleration="iqn_ils",
+        reuse=a.reuse,
+        measures=(
+            ConvergenceMeasure(field="rho", kind="relative", tol=a.tol),
+            ConvergenceMeasure(field="psi", kind="relative", tol=a.tol),
+        ),
+        max_iterations=100,
+    )
+    print(f"mesh: {a.variant} coarse, {solver.n_dofs} dofs, {solver.n_coupling} coupling nodes")
+    print(f"steps: {tc.n_steps} x dt={a.dt}, c={a.c:g}, coupling rel tol {a.tol:g}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
+    )
+
+    mono = MonolithicSolver(solver, params, load, rho0, config=MonolithicConfig(tol=1e-8))
+    t0 = time.perf_counter()
+    mr = run_monolithic(mono, tc)
+    t_mono = time.perf_counter() - t0
+
+    M = MechanicsParticipant(solver, load, rho0)
+    B = BiologyParticipant(params, rho0)
+    t0 = time.perf_counter()
+    res = run_coupled(M, B, tc, cfg, rho0=rho0)
+    t_gs = time.perf_counter() - t0
+
+    d = np.max(np.abs(res.final["rho"] - mr.rho[-1])) / params.rho_ref
+    newton = np.mean([s.iterations for s in mr.steps])
+    inside = res.total_time_in()
+    print(f"monolithic:        {t_mono:8.2f} s, {newton:.2f} Newton iterations per step")
+    print(
+        f"GS + IQN-ILS:      {t_gs:8.2f} s, {res.mean_iterations:.2f} coupling iterations per "
+        f"step (max {res.iterations.max()}); in mechanics {inside.get('mechanics', 0):.2f} s, "
+        f"in biology {inside.get('biology', 0):.2f} s"
+    )
+    print(f"time ratio GS/monolithic: {t_gs / t_mono:.2f}")
+    print(f"max |rho_GS - rho_mono| / rho* at t_end: {d:.2e}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
