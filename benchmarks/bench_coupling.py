@@ -6,13 +6,14 @@ stepwise head load, backward Euler biology with the default rate constant, t in
 iterations per step, mean monolithic Newton iterations and the largest density
 difference between the two.
 
-Usage: python benchmarks/bench_coupling.py [--variant hf|fp] [--t-end 1.0] [--dt 0.05]
-       [--tol 1e-6] [--reuse 8]
+Usage: python benchmarks/bench_coupling.py [--mesh femur|rectangle] [--variant hf|fp]
+       [--t-end 0.2] [--dt 0.05] [--tol 1e-6] [--reuse 4] [--extrapolation 1] [--c 1e6]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import time
 
@@ -32,14 +33,21 @@ from orchestrator.participants import BiologyParticipant, MechanicsParticipant
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--variant", default="hf", choices=("hf", "fp"))
-    ap.add_argument("--t-end", type=float, default=1.0)
+    ap.add_argument("--mesh", default="femur", choices=("femur", "rectangle"))
+    ap.add_argument("--t-end", type=float, default=0.2)
     ap.add_argument("--dt", type=float, default=0.05)
     ap.add_argument("--tol", type=float, default=1e-6)
-    ap.add_argument("--reuse", type=int, default=8)
+    ap.add_argument("--reuse", type=int, default=4)
+    ap.add_argument("--extrapolation", type=int, default=1, choices=(0, 1))
     ap.add_argument("--c", type=float, default=biology.DEFAULT_C)
     a = ap.parse_args(argv)
 
-    tmesh = load_geometry(GeometryConfig(variant=a.variant, size="coarse", homogeneous=True))
+    if a.mesh == "femur":
+        tmesh = load_geometry(GeometryConfig(variant=a.variant, size="coarse", homogeneous=True))
+    else:  # the 40 x 10 mm cantilever of tests/orchestrator/test_master_rectangle.py
+        from mechanics.shapes import rectangle
+
+        tmesh = rectangle(40.0, 10.0, 12, 3)
     solver = MechanicsSolver(tmesh, MechanicsConfig())
     params = biology.BiologyParams(c=a.c)
     lc = LoadConfig(kind="growth")
@@ -54,17 +62,18 @@ def main(argv=None) -> int:
         mode="iterative",
         acceleration="iqn_ils",
         reuse=a.reuse,
+        extrapolation=a.extrapolation,
         measures=(
             ConvergenceMeasure(field="rho", kind="relative", tol=a.tol),
             ConvergenceMeasure(field="psi", kind="relative", tol=a.tol),
         ),
         max_iterations=100,
     )
-    print(f"mesh: {a.variant} coarse, {solver.n_dofs} dofs, {solver.n_coupling} coupling nodes")
+    name = f"{a.variant} coarse femur" if a.mesh == "femur" else "rectangle"
+    print(f"mesh: {name}, {solver.n_dofs} dofs, {solver.n_coupling} coupling nodes")
     print(f"steps: {tc.n_steps} x dt={a.dt}, c={a.c:g}, coupling rel tol {a.tol:g}")
-    print(
-        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
-    )
+    machine = platform.processor() or platform.machine()
+    print(f"machine: {machine}, {os.cpu_count()} cpus, python {platform.python_version()}")
 
     mono = MonolithicSolver(solver, params, load, rho0, config=MonolithicConfig(tol=1e-8))
     t0 = time.perf_counter()
