@@ -321,3 +321,12 @@ def test_iqn_solves_a_linear_fixed_point_in_n_plus_one_iterations_and_respects_b
     acc.set_bounds(np.full(n, -0.01), np.full(n, 0.01))
     y = acc.update(np.zeros(n), 100 * np.ones(n))
     assert np.all(np.abs(y) <= 0.01)
+
+
+def test_trapezoidal_biology_with_substeps_matches_monolithic():
+    params = biology.BiologyParams(c=8e4, integrator="trapezoidal", substeps=3)
+    mech, M, B, rho0 = make(params=params)
+    ref = MonolithicSolver(ToyMechanics(), params, toy_load, rho0)
+    res = run_coupled(M, B, TIME, tight(reference="monolithic"), rho0=rho0, reference=ref)
+    assert max(s.reference_diff["rho"] for s in res.steps) < 1e-8
+    assert max(s.reference_diff["u"] for s in res.steps) < 1e-8
