@@ -286,7 +286,7 @@ def test_build_fmus_command_builds_a_scenario_variant(tmp_path):
     res = simulate_fmu(
         str(mech),
         stop_time=0.05,
-        step_size=0.05,
+        output_interval=0.05,
         start_values={"load": 1000.0},
         output=["zone2.von_mises", "zone4.von_mises"],
     )
