@@ -132,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     except ImportError as exc:
         raise CLIError(
             f"gmsh cannot be imported ({exc}); the PyPI gmsh wheel needs the system "
-            "libraries libGLU, libGL and libX11 (e.g. apt-get install libglu1-mesa libxft2)"
+            "libraries libGLU, libGL, libX11, libXrender, libXcursor, libXft, libXinerama (Debian: "
+            "apt-get install libglu1-mesa libgl1 libxrender1 libxcursor1 libxft2 libxinerama1)"
         ) from exc
     from mechanics.io import read_mesh
 
