@@ -83,7 +83,9 @@ def read_mesh(
     if not path.is_file():
         raise MeshFileError(f"mesh file {str(path)!r} does not exist")
     try:
-        m = meshio.read(path)
+        # meshio guesses .msh as ansys first (and prints a blank line): say gmsh.
+        fmt = "gmsh" if path.suffix.lower() == ".msh" else None
+        m = meshio.read(path, file_format=fmt)
     except (Exception, SystemExit) as exc:  # meshio raises many types, even SystemExit
         raise MeshFileError(f"cannot read mesh file {str(path)!r}: {exc}") from exc
     tri_blocks = [i for i, c in enumerate(m.cells) if c.type in _TRI]
