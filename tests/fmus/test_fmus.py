@@ -293,3 +293,15 @@ def test_build_fmus_command_builds_a_scenario_variant(tmp_path):
     assert res["zone4.von_mises"][-1] > 0.0
     with pytest.raises(CLIError, match="no-such-scenario"):
         build_fmus.run(p.parse_args(["no-such-scenario", "--out", str(tmp_path)]))
+
+
+def test_reset_returns_to_a_fresh_instance(open_fmu):
+    b = open_fmu("Biology")
+    n = len(b.array_vrs("psi"))
+    b.init(psi=np.full(n, 0.03))
+    b.slave.doStep(0.0, 0.05)
+    assert b.get(["rho[1]"])[0] != 800.0
+    b.slave.reset()
+    b.init()
+    assert b.get(["rho[1]", "psi[1]"]).tolist() == [800.0, 0.0]
+    b.slave.doStep(0.0, 0.05)
