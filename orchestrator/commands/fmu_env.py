@@ -8,7 +8,7 @@ NAME = "fmu-env"
 HELP = (
     "Print the environment variables (libpython, PYTHONHOME, PYTHONPATH) that a host "
     "without its own Python (a C/C++ importer) needs to run Mechanics.fmu and Biology.fmu "
-    "built by this installation; e.g. eval \"$(bone-cosim fmu-env)\"."
+    'built by this installation; e.g. eval "$(bone-cosim fmu-env)".'
 )
 
 
