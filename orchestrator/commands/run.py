@@ -1,0 +1,126 @@
+"""``bone-cosim run``: run a scenario (example 2 by default) and write results and figures."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+NAME = "run"
+HELP = (
+    "Run a scenario (a TOML file, or the shipped 'example1' / 'example2'; default "
+    "example2) through the FMUs, writing a ParaView time series, zones.csv, coupling.csv, "
+    "summary.json and figures into the output directory; --resume continues a killed run."
+)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Register the options of the sub-command."""
+    parser.add_argument(
+        "scenario",
+        nargs="?",
+        default=None,
+        metavar="SCENARIO",
+        help="scenario TOML file or shipped name (example1, example2); default example2",
+    )
+    parser.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="output directory (default: results/<scenario name>)",
+    )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a scenario field, e.g. --set time.t_end=2 --set geometry.size=medium "
+        "(repeatable; the value is read as TOML)",
+    )
+    parser.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    parser.add_argument(
+        "--in-process",
+        action="store_true",
+        help="run the solvers in this process instead of through the FMUs",
+    )
+    parser.add_argument(
+        "--resume",
+        default=None,
+        metavar="DIR",
+        help="continue the interrupted run in DIR from its last saved step",
+    )
+    parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+
+
+class _Bar:
+    """tqdm progress bar: femur, time, coupling iterations and residual of the last step."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.bar = None
+
+    def __call__(self, ev) -> None:
+        if self.quiet:
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=ev.total,
+                initial=ev.done_before - 1,
+                unit="step",
+                file=sys.stderr,
+                dynamic_ncols=True,
+            )
+        post = {"femur": ev.unit, "t": f"{ev.t:.3f}", "step": f"{ev.step}/{ev.n_steps}"}
+        if not math.isnan(ev.residual):
+            post["it"] = ev.iterations
+            post["res"] = f"{ev.residual:.1e}"
+        self.bar.set_postfix(post, refresh=False)
+        self.bar.update(ev.done_before - self.bar.n)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run (or resume) the study, then draw the figures."""
+    from orchestrator.cli import CLIError
+    from orchestrator.config_io import ConfigError
+    from orchestrator.study import StudyError, load_run_scenario, resume_study, run_study
+
+    bar = _Bar(args.quiet)
+    try:
+        if args.resume is not None:
+            if args.scenario is not None or args.overrides or args.in_process:
+                raise CLIError(
+                    "--resume DIR continues the run stored in DIR: do not give a scenario, "
+                    "--set or --in-process with it"
+                )
+            out = Path(args.resume)
+            summary = resume_study(out, progress=bar)
+            scenario = load_run_scenario(out)
+        else:
+            from orchestrator.scenario import load_scenario
+
+            try:
+                scenario = load_scenario(args.scenario, args.overrides)
+            except (ConfigError, ValueError) as exc:
+                raise CLIError(str(exc)) from exc
+            out = Path(args.out) if args.out else Path("results") / scenario.name
+            summary = run_study(scenario, out, in_process=args.in_process, progress=bar)
+    except StudyError as exc:
+        raise CLIError(str(exc)) from exc
+    finally:
+        bar.close()
+    if scenario.output.figures and not args.no_figures:
+        from orchestrator.plots import make_figures
+
+        figs = make_figures(out)
+        summary["figures"] = [str(p.relative_to(out)) for p in figs]
+    if not args.quiet:
+        print(f"results in {out} (run time {summary['run_time_s']:.1f} s)")
+    return 0
