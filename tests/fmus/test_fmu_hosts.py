@@ -77,6 +77,16 @@ def test_c_host_without_python_matches_fmpy(built, open_fmu, tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
     env.update(fmu_environment())
     env["BAD_VR"] = str(m.vr["rho[5]"])
+    # In that environment the project's packages are not importable: the FMU must use
+    # the copies in its resources/ (it works from any directory).
+    probe = subprocess.run(
+        [str(Path(env["PYTHONHOME"]) / "bin" / "python3"), "-c", "import mechanics"],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        check=False,
+    )
+    assert probe.returncode != 0
     d = built.unzipped["Mechanics"]
     proc = subprocess.run(
         [str(exe), str(d), "Mechanics", m.md.guid, str(H), "2", str(setfile)]
@@ -84,6 +94,7 @@ def test_c_host_without_python_matches_fmpy(built, open_fmu, tmp_path):
         capture_output=True,
         text=True,
         env=env,
+        cwd=tmp_path,
         timeout=300,
         check=False,
     )
