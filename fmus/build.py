@@ -10,7 +10,7 @@ The FMU layout (linux64)::
     resources/model/                     mesh, scenario TOML, coupling.npz, guid
 
 so an FMU runs from any directory with only the third-party packages (numpy, scipy,
-scikit-fem, meshio) importable in the host's Python.
+scikit-fem) importable in the host's Python.
 """
 
 from __future__ import annotations

@@ -3,7 +3,7 @@
 The FMU binary (the status shim) loads libpython with ``RTLD_GLOBAL`` when the host
 has not, then pythonfmu's wrapper starts an embedded interpreter. That interpreter
 must find this installation's standard library and third-party packages (numpy,
-scipy, scikit-fem, meshio); the project's own packages travel inside the FMU.
+scipy, scikit-fem); the project's own packages travel inside the FMU.
 """
 
 from __future__ import annotations
