@@ -1,0 +1,307 @@
+"""The paper's figures for our model, drawn (matplotlib, Agg) from a run's output directory.
+
+Growth study (example 2):
+
+- ``density_maps.png``: density of HF and FP at t = 4.5, 5.5, 7 (the output times
+  nearest to these), one colour scale for all panels;
+- ``load.png``: the stepwise head load;
+- ``zones_growth.png``: density, strain and stimulus over time in zones 1-4.
+
+Activities study (example 1):
+
+- ``von_mises_walking_peak.png``: von Mises stress of HF and FP at the walking peak;
+- ``zones_activities.png``: zone von Mises stress and strain over the cycle for each
+  activity.
+
+Everything is read back from the files of the run (``zones.csv``, the ``.pvd`` series),
+so the figures show exactly what was written.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .results import read_csv, read_pvd
+
+__all__ = ["GROWTH_MAP_TIMES", "make_figures"]
+
+#: Times of the paper's density maps (Fig. 4).
+GROWTH_MAP_TIMES = (4.5, 5.5, 7.0)
+
+_ZONE_STYLE = {
+    "zone1": ("tab:red", "-", "zone 1 medial diaphysis (HF)"),
+    "zone2": ("tab:red", "--", "zone 2 medial diaphysis (FP)"),
+    "zone3": ("tab:blue", "-", "zone 3 inferior neck (HF)"),
+    "zone4": ("tab:blue", "--", "zone 4 calcar (FP)"),
+}
+_FEMUR_TITLE = {"hf": "healthy femur (HF)", "fp": "femur with prosthesis (FP)"}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    """Save a figure as PNG atomically and close it."""
+    import io
+
+    import matplotlib.pyplot as plt
+
+    from .results import atomic_write_bytes
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _read_vtu(path: Path) -> Any:
+    import meshio
+
+    return meshio.read(path)
+
+
+def _series(out: Path, unit: str) -> list[tuple[float, Path]]:
+    p = out / f"{unit}.pvd"
+    return read_pvd(p) if p.is_file() else []
+
+
+def _nearest(series: list[tuple[float, Path]], times) -> list[tuple[float, Path]]:
+    if not series:
+        return []
+    ts = np.array([t for t, _ in series])
+    chosen = []
+    for t in times:
+        i = int(np.argmin(np.abs(ts - t)))
+        if series[i] not in chosen:
+            chosen.append(series[i])
+    if len(chosen) < min(len(times), len(series)):  # short run: its last output times
+        chosen = series[-min(len(times), len(series)) :]
+    return chosen
+
+
+def _proximal_window(ax, pts: np.ndarray, frac: float = 1.0) -> None:
+    ax.set_aspect("equal")
+    ax.set_xlim(pts[:, 0].min() - 2, pts[:, 0].max() + 2)
+    ymax = pts[:, 1].max()
+    ax.set_ylim(ymax - frac * (ymax - pts[:, 1].min()) - 2, ymax + 2)
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def _map(ax, m, values: np.ndarray, *, point: bool, vmin: float, vmax: float, cmap: str):
+    """Draw a nodal (point) or element field on the triangles; implant cells in grey."""
+    pts = m.points[:, :2]
+    tri = m.cells_dict["triangle"]
+    if point:
+        good = np.all(np.isfinite(values[tri]), axis=1)
+        ax.tripcolor(
+            pts[:, 0],
+            pts[:, 1],
+            tri[~good] if (~good).any() else tri[:1],
+            facecolors=np.zeros(int((~good).sum()) or 1),
+            cmap="Greys",
+            vmin=-1,
+            vmax=1,
+            alpha=0.6 if (~good).any() else 0.0,
+        )
+        im = ax.tripcolor(
+            pts[:, 0],
+            pts[:, 1],
+            tri[good],
+            np.nan_to_num(values),
+            shading="gouraud",
+            vmin=vmin,
+            vmax=vmax,
+            cmap=cmap,
+        )
+    else:
+        im = ax.tripcolor(
+            pts[:, 0], pts[:, 1], tri, facecolors=values, vmin=vmin, vmax=vmax, cmap=cmap
+        )
+    _proximal_window(ax, pts)
+    return im
+
+
+def _density_maps(out: Path, variants: list[str]) -> Path | None:
+    plt = _plt()
+    panels = {v: _nearest(_series(out, v), GROWTH_MAP_TIMES) for v in variants}
+    panels = {v: s for v, s in panels.items() if s}
+    if not panels:
+        return None
+    meshes = {v: [(t, _read_vtu(p)) for t, p in s] for v, s in panels.items()}
+    vals = np.concatenate(
+        [
+            m.point_data["density"][np.isfinite(m.point_data["density"])]
+            for s in meshes.values()
+            for _, m in s
+        ]
+    )
+    vmin, vmax = 0.0, float(np.max(vals))
+    ncol = max(len(s) for s in meshes.values())
+    fig, axes = plt.subplots(
+        len(meshes), ncol, figsize=(2.3 * ncol + 0.8, 5.2 * len(meshes)), squeeze=False
+    )
+    im = None
+    for i, (v, s) in enumerate(meshes.items()):
+        for j in range(ncol):
+            ax = axes[i, j]
+            if j >= len(s):
+                ax.axis("off")
+                continue
+            t, m = s[j]
+            im = _map(
+                ax, m, m.point_data["density"], point=True, vmin=vmin, vmax=vmax, cmap="viridis"
+            )
+            ax.set_title(f"{v.upper()}, t = {t:g}", fontsize=9)
+    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, pad=0.02)
+    cb.set_label("density (kg/m³)")
+    fig.suptitle("Bone density (one colour scale; implant grey)", fontsize=10)
+    path = out / "figures" / "density_maps.png"
+    _save(fig, path)
+    return path
+
+
+def _load_figure(out: Path, scenario: Any) -> Path:
+    from mechanics.activities import load_at
+
+    plt = _plt()
+    t = np.linspace(scenario.time.t_start, scenario.time.t_end, 4001)
+    f, _ = load_at(t, scenario.loads)
+    grid = scenario.time.grid()
+    fg, _ = load_at(grid, scenario.loads)
+    fig, ax = plt.subplots(figsize=(5.5, 3.0))
+    ax.plot(t, f, "k-", lw=1.2, label="load(t)")
+    ax.plot(grid, fg, "o", ms=2.0, color="tab:orange", label="value at each step end")
+    ax.set_xlabel("t")
+    ax.set_ylabel("force on the head (N)")
+    ax.set_title("Stepwise load of the growth example", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "figures" / "load.png"
+    _save(fig, path)
+    return path
+
+
+def _zone_lines(ax, rows: list[dict], key: str, xkey: str = "t") -> None:
+    zones = sorted({r["zone"] for r in rows})
+    for z in zones:
+        zr = sorted((r for r in rows if r["zone"] == z), key=lambda r: int(r["step"]))
+        c, ls, label = _ZONE_STYLE.get(z, (None, "-", z))
+        ax.plot([r[xkey] for r in zr], [r[key] for r in zr], color=c, ls=ls, lw=1.3, label=label)
+
+
+def _zones_growth(out: Path, rows: list[dict], scenario: Any) -> Path:
+    plt = _plt()
+    fig, axes = plt.subplots(3, 1, figsize=(6.0, 7.5), sharex=True)
+    for ax, key, lab in zip(
+        axes,
+        ("rho", "strain", "stimulus"),
+        ("density (kg/m³)", "equivalent strain (-)", "stimulus (MPa)"),
+        strict=True,
+    ):
+        _zone_lines(ax, rows, key)
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[2].axhline(scenario.biology.psi_ref, color="k", lw=0.8, ls=":", label="ψ* (equilibrium)")
+    axes[0].legend(fontsize=7, loc="best")
+    axes[2].legend(fontsize=7, loc="best")
+    axes[2].set_xlabel("t")
+    fig.suptitle("Zones 1-4 over time (growth example)", fontsize=10)
+    fig.tight_layout()
+    path = out / "figures" / "zones_growth.png"
+    _save(fig, path)
+    return path
+
+
+def _walking_peak(out: Path, variants: list[str], activity: str = "walking") -> Path | None:
+    import json
+
+    plt = _plt()
+    summary = json.loads((out / "summary.json").read_text())
+    maps = []
+    for v in variants:
+        unit = f"{v}_{activity}"
+        s = _series(out, unit)
+        if not s:
+            continue
+        tp = summary.get("units", {}).get(unit, {}).get("peak_load_t", s[-1][0])
+        t, p = min(s, key=lambda x: abs(x[0] - tp))
+        maps.append((v, t, _read_vtu(p)))
+    if not maps:
+        return None
+    vmax = max(float(np.max(m.cell_data["von_mises"][0])) for _, _, m in maps)
+    fig, axes = plt.subplots(1, len(maps), figsize=(2.8 * len(maps) + 0.8, 5.5), squeeze=False)
+    im = None
+    for ax, (v, t, m) in zip(axes[0], maps, strict=True):
+        im = _map(ax, m, m.cell_data["von_mises"][0], point=False, vmin=0.0, vmax=vmax, cmap="jet")
+        ax.set_title(f"{v.upper()}, t = {t:.2f} s", fontsize=9)
+    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, pad=0.02)
+    cb.set_label("von Mises stress (MPa)")
+    fig.suptitle(f"Von Mises stress at the {activity} peak", fontsize=10)
+    path = out / "figures" / "von_mises_walking_peak.png"
+    _save(fig, path)
+    return path
+
+
+def _zones_activities(out: Path, rows: list[dict], activities: list[str]) -> Path:
+    plt = _plt()
+    acts = [a for a in activities if any(r["activity"] == a for r in rows)]
+    fig, axes = plt.subplots(
+        2, max(1, len(acts)), figsize=(3.6 * max(1, len(acts)), 5.6), squeeze=False
+    )
+    for j, a in enumerate(acts):
+        ar = [r for r in rows if r["activity"] == a]
+        for i, (key, lab) in enumerate(
+            (("von_mises", "von Mises (MPa)"), ("strain", "equivalent strain (-)"))
+        ):
+            ax = axes[i, j]
+            _zone_lines(ax, ar, key)
+            ax.grid(alpha=0.3)
+            if j == 0:
+                ax.set_ylabel(lab)
+            if i == 0:
+                ax.set_title(a.replace("_", " "), fontsize=9)
+            else:
+                ax.set_xlabel("t (s)")
+    axes[0, 0].legend(fontsize=6, loc="best")
+    fig.suptitle("Zones 1-4 over one cycle (no growth)", fontsize=10)
+    fig.tight_layout()
+    path = out / "figures" / "zones_activities.png"
+    _save(fig, path)
+    return path
+
+
+def make_figures(out_dir: str | Path) -> list[Path]:
+    """Draw the figures of the run in ``out_dir`` into ``out_dir/figures``.
+
+    Returns
+    -------
+    list of Path
+        The PNG files written.
+    """
+    from .scenario import load_scenario
+
+    out = Path(out_dir)
+    scenario = load_scenario(out / "scenario.toml")
+    (out / "figures").mkdir(exist_ok=True)
+    rows = read_csv(out / "zones.csv")
+    variants = list(scenario.variants)
+    figs: list[Path | None] = []
+    if scenario.study == "growth":
+        figs.append(_density_maps(out, variants))
+        figs.append(_load_figure(out, scenario))
+        figs.append(_zones_growth(out, rows, scenario))
+    else:
+        figs.append(_walking_peak(out, variants))
+        figs.append(_zones_activities(out, rows, list(scenario.activities)))
+    return [p for p in figs if p is not None]
