@@ -26,7 +26,7 @@ from mechanics.geometry import GeometryConfig, load_geometry
 from mechanics.solver import MechanicsSolver
 from orchestrator.convergence import ConvergenceMeasure
 from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
-from orchestrator.monolithic import MonolithicConfig, MonolithicSolver, run_monolithic
+from orchestrator.monolithic import MonolithicConfig, MonolithicSolver
 from orchestrator.participants import BiologyParticipant, MechanicsParticipant
 
 
@@ -75,19 +75,23 @@ def main(argv=None) -> int:
     machine = platform.processor() or platform.machine()
     print(f"machine: {machine}, {os.cpu_count()} cpus, python {platform.python_version()}")
 
-    mono = MonolithicSolver(solver, params, load, rho0, config=MonolithicConfig(tol=1e-8))
-    t0 = time.perf_counter()
-    mr = run_monolithic(mono, tc)
-    t_mono = time.perf_counter() - t0
-
     M = MechanicsParticipant(solver, load, rho0)
     B = BiologyParticipant(params, rho0)
     t0 = time.perf_counter()
     res = run_coupled(M, B, tc, cfg, rho0=rho0)
     t_gs = time.perf_counter() - t0
 
-    d = np.max(np.abs(res.final["rho"] - mr.rho[-1])) / params.rho_ref
-    newton = np.mean([s.iterations for s in mr.steps])
+    # the monolithic Newton on exactly the accepted steps of the staggered run (a step
+    # that a unit discarded was retried there with half the step)
+    mono = MonolithicSolver(solver, params, load, rho0, config=MonolithicConfig(tol=1e-8))
+    t0 = time.perf_counter()
+    msteps = [mono.advance(s.t, s.H) for s in res.steps]
+    t_mono = time.perf_counter() - t0
+    mr_rho = msteps[-1].rho
+
+    d = np.max(np.abs(res.final["rho"] - mr_rho)) / params.rho_ref
+    newton = np.mean([s.iterations for s in msteps])
+    retries = sum(s.retries for s in res.steps)
     inside = res.total_time_in()
     print(f"monolithic:        {t_mono:8.2f} s, {newton:.2f} Newton iterations per step")
     print(
@@ -95,6 +99,7 @@ def main(argv=None) -> int:
         f"step (max {res.iterations.max()}); in mechanics {inside.get('mechanics', 0):.2f} s, "
         f"in biology {inside.get('biology', 0):.2f} s"
     )
+    print(f"accepted steps: {len(res.steps)} ({retries} discarded attempts retried)")
     print(f"time ratio GS/monolithic: {t_gs / t_mono:.2f}")
     print(f"max |rho_GS - rho_mono| / rho* at t_end: {d:.2e}")
     return 0
