@@ -100,6 +100,9 @@ def main(argv=None) -> int:
         f"in biology {inside.get('biology', 0):.2f} s"
     )
     print(f"accepted steps: {len(res.steps)} ({retries} discarded attempts retried)")
+    for s in res.steps:
+        for msg in s.discards:
+            print(f"  discarded at t={s.t:g}: {msg[:200]}")
     print(f"time ratio GS/monolithic: {t_gs / t_mono:.2f}")
     print(f"max |rho_GS - rho_mono| / rho* at t_end: {d:.2e}")
     return 0

@@ -288,6 +288,8 @@ class StepRecord:
         included.
     retries
         Number of discarded attempts before this step was accepted.
+    discards
+        The message of each discarded attempt (which unit, why, at which H).
     reference_diff
         Difference to the monolithic reference at ``t + H``: ``rho``
         (max |drho| / rho_ref), ``psi`` (max |dpsi| / max |psi_m|), ``u``
@@ -303,6 +305,7 @@ class StepRecord:
     omegas: list[float]
     time_in: dict[str, float]
     retries: int = 0
+    discards: list[str] = field(default_factory=list)
     reference_diff: dict[str, float] = field(default_factory=dict)
 
 
@@ -649,6 +652,7 @@ def run_coupled(
         while t < t_target - 1e-12 * max(1.0, abs(t_target)):
             h = min(h_cur, t_target - t)
             retries = 0
+            discards: list[str] = []
             timer = _Timer()
             while True:
                 try:
@@ -665,11 +669,13 @@ def run_coupled(
                             result=res,
                         ) from exc
                     retries += 1
+                    discards.append(f"H={h:g}: {exc}")
                     h = h_cur = h_new
                 except CouplingError as exc:
                     exc.result = res
                     raise
             rec.retries = retries
+            rec.discards = discards
             rec.time_in = dict(timer.acc)
             if rec.status == "max_iterations":
                 msg = (

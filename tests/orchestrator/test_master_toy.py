@@ -263,6 +263,7 @@ def test_discarded_step_is_retried_with_smaller_steps_and_lands_on_the_grid():
     np.testing.assert_allclose(res.times, np.linspace(0, 0.4, 5))
     assert max(s.H for s in res.steps) <= 0.03
     assert sum(s.retries for s in res.steps) > 0
+    assert "too long" in res.steps[0].discards[0]
     # same answer as the run with the small step throughout
     ref = run(tight(), time=TimeConfig(t_end=0.4, dt=0.025))
     np.testing.assert_allclose(res.final["rho"], ref.final["rho"], rtol=1e-8)
