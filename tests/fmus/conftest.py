@@ -109,3 +109,12 @@ def open_fmu(built):
             f.close()
         except Exception:  # noqa: BLE001 - best effort cleanup
             pass
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _collect_fmu_objects_before_exit():
+    """Free importer objects (libcosim executions, fmpy slaves) while Python is alive."""
+    yield
+    import gc
+
+    gc.collect()
