@@ -425,10 +425,18 @@ class _Run:
             if not self.in_process:
                 fmu_dir = self.out / "fmus" / variant
                 _build_fmus(self.sc, femur, fmu_dir)
-            if activity is None:
-                self._growth(femur, unit, fmu_dir, ck)
-            else:
-                self._activity(femur, activity, unit, fmu_dir, ck)
+            from .participants import CouplingError
+
+            try:
+                if activity is None:
+                    self._growth(femur, unit, fmu_dir, ck)
+                else:
+                    self._activity(femur, activity, unit, fmu_dir, ck)
+            except CouplingError as exc:
+                raise StudyError(
+                    f"{unit}: {exc}; every finished step is kept in {self.out} (change the "
+                    "coupling settings and start a new run)"
+                ) from exc
         self.flush()
         s = self.summary(complete=True)
         atomic_write_json(self.out / "summary.json", s)
@@ -517,7 +525,7 @@ class _Run:
                             "femur": femur.variant,
                             "activity": "growth",
                             "step": k if on_grid else state["step"] + 1,
-                            "t": t_end,
+                            "t": float(self.grid[k]) if on_grid else t_end,
                             "H": rec.H,
                             "iterations": rec.iterations,
                             "status": rec.status,

@@ -1,0 +1,249 @@
+"""The paper's two examples through ``bone-cosim run`` at the coarse size.
+
+Default tests shorten the time span with ``--set`` (t in [0, 0.3] with loose coupling
+for the growth example; two steps per activity for example 1) so that the whole module runs in a
+few minutes on a busy 2-core machine; the full-length growth example (t in [0, 7],
+dt = 0.05) with every qualitative finding of the paper is marked ``slow``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orchestrator.cli import main
+from orchestrator.results import read_csv, read_pvd
+
+pytestmark = pytest.mark.fmu
+
+SHORT_GROWTH = [
+    "--set",
+    "time.t_end=0.3",
+    "--set",
+    "time.output_times=[0.15, 0.3]",
+    "--set",
+    "coupling.mode=loose",  # one pass per step: the iterative mode is the slow test's
+]
+SHORT_ACTIVITIES = ["--set", "time.dt=0.1", "--set", "time.t_end=0.2"]
+
+
+def _run(args: list[str]) -> None:
+    assert main(["run", *args, "-q"]) == 0
+
+
+@pytest.fixture(scope="module")
+def example2(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ex2") / "run"
+    _run(["example2", "--out", str(out), *SHORT_GROWTH])  # through the FMUs
+    return out
+
+
+@pytest.fixture(scope="module")
+def example1(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("ex1") / "run"
+    _run(["example1", "--out", str(out), *SHORT_ACTIVITIES])
+    return out
+
+
+def _zone_weights(variant: str, homogeneous: bool) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """zone -> (vertex indices, P1 weights int_zone phi_i), from the mesh alone."""
+    from mechanics.geometry import GeometryConfig, load_geometry
+
+    tm = load_geometry(GeometryConfig(variant=variant, size="coarse", homogeneous=homogeneous))
+    p, t = tm.mesh.p, tm.mesh.t
+    out = {}
+    for z, el in tm.zones.items():
+        tri = t[:, np.asarray(el)]
+        a, b, c = (p[:, tri[i]] for i in range(3))
+        area = 0.5 * np.abs((b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1]))
+        w = np.zeros(p.shape[1])
+        for i in range(3):
+            np.add.at(w, tri[i], area / 3)
+        out[z] = (tri, w, area)
+    return out
+
+
+def _png_ok(path: Path) -> None:
+    import matplotlib.image as mpimg
+
+    assert path.is_file(), path
+    assert path.stat().st_size > 10_000, f"{path} is suspiciously small"
+    img = mpimg.imread(path)
+    assert img.ndim == 3 and min(img.shape[:2]) > 200
+    assert float(np.std(img[..., :3])) > 0.05, f"{path} is nearly uniform"
+
+
+def test_example2_writes_every_output(example2):
+    for name in ("scenario.toml", "zones.csv", "coupling.csv", "summary.json"):
+        assert (example2 / name).is_file(), name
+    for v in ("hf", "fp"):
+        series = read_pvd(example2 / f"{v}.pvd")
+        assert [t for t, _ in series] == pytest.approx([0.15, 0.3])
+        for _, f in series:
+            assert f.is_file()
+        assert (example2 / "fmus" / v / "Mechanics.fmu").is_file()
+    for fig in ("density_maps.png", "load.png", "zones_growth.png"):
+        _png_ok(example2 / "figures" / fig)
+    s = json.loads((example2 / "summary.json").read_text())
+    assert s["status"] == "complete" and s["fmu"] is True
+    assert s["scenario"]["name"] == "example2" and s["scenario"]["time"]["t_end"] == 0.3
+    assert {"numpy", "fmpy", "scikit-fem", "python"} <= set(s["versions"])
+    assert s["run_time_s"] > 0
+    coupling = read_csv(example2 / "coupling.csv")
+    assert len(coupling) == 12
+    assert all(r["status"] == "loose" and r["iterations"] == 1 for r in coupling)
+    assert s["units"]["hf"]["iterations"]["total"] == sum(
+        r["iterations"] for r in coupling if r["femur"] == "hf"
+    )
+
+
+def test_example2_zones_csv_matches_the_fields(example2):
+    import meshio
+
+    rows = read_csv(example2 / "zones.csv")
+    for v in ("hf", "fp"):
+        zw = _zone_weights(v, homogeneous=True)
+        for t, f in read_pvd(example2 / f"{v}.pvd"):
+            m = meshio.read(f)
+            rho = m.point_data["density"]
+            vm = m.cell_data["von_mises"][0]
+            for z, (tri, w, area) in zw.items():
+                (row,) = [
+                    r for r in rows if r["femur"] == v and r["zone"] == z and abs(r["t"] - t) < 1e-9
+                ]
+                assert row["rho"] == pytest.approx(w @ np.nan_to_num(rho) / w.sum(), rel=1e-9)
+                vm_zone = _cell_zone_average(m, tri, vm, area)
+                assert row["von_mises"] == pytest.approx(vm_zone, rel=1e-6)
+
+
+def _cell_zone_average(m, tri: np.ndarray, cell_values: np.ndarray, area: np.ndarray) -> float:
+    """Area average of an element field over the zone triangles (matched by vertices)."""
+    cells = m.cells_dict["triangle"]
+    index = {tuple(sorted(c)): i for i, c in enumerate(cells.tolist())}
+    ids = np.array([index[tuple(sorted(c))] for c in tri.T.tolist()])
+    return float(cell_values[ids] @ area / area.sum())
+
+
+def test_example2_summary_matches_zones_csv(example2):
+    rows = read_csv(example2 / "zones.csv")
+    s = json.loads((example2 / "summary.json").read_text())
+    for v, zones in (("hf", ("zone1", "zone3")), ("fp", ("zone2", "zone4"))):
+        assert set(s["units"][v]["zones"]) == set(zones)
+        for z in zones:
+            zr = sorted(
+                (r for r in rows if r["femur"] == v and r["zone"] == z), key=lambda r: r["t"]
+            )
+            assert len(zr) == 7  # t = 0, 0.05, ..., 0.3
+            got = s["units"][v]["zones"][z]
+            assert got["final_rho"] == zr[-1]["rho"]
+            assert got["peak_rho"] == max(r["rho"] for r in zr)
+            assert got["final_stimulus"] == zr[-1]["stimulus"]
+
+
+def test_example2_short_run_shows_stress_shielding_and_walls(example2):
+    s = json.loads((example2 / "summary.json").read_text())
+    hf, fp = s["units"]["hf"], s["units"]["fp"]
+    # zone 4 (FP calcar) well below the same place in HF (zone 3)
+    assert fp["zones"]["zone4"]["final_rho"] < 0.8 * hf["zones"]["zone3"]["final_rho"]
+    # the medial and lateral cortical walls are denser than the canal between them
+    prof = hf["shaft_profile"]
+    assert prof["medial_wall_max_rho"] > 2 * prof["canal_min_rho"]
+    assert prof["lateral_wall_max_rho"] > 2 * prof["canal_min_rho"]
+
+
+def test_example1_writes_every_output_and_peaks_match(example1):
+    rows = read_csv(example1 / "zones.csv")
+    s = json.loads((example1 / "summary.json").read_text())
+    assert s["status"] == "complete" and s["study"] == "activities"
+    for v, zones in (("hf", ("zone1", "zone3")), ("fp", ("zone2", "zone4"))):
+        for a in ("walking", "stairs_up", "stairs_down"):
+            unit = f"{v}_{a}"
+            assert read_pvd(example1 / f"{unit}.pvd"), unit
+            for z in zones:
+                zr = [r for r in rows if r["femur"] == v and r["activity"] == a and r["zone"] == z]
+                assert len(zr) == 3
+                assert s["units"][unit]["zones"][z]["peak_von_mises"] == max(
+                    r["von_mises"] for r in zr
+                )
+            assert s["units"][unit]["at_peak"]["peak_von_mises_cortical"] > 0
+    assert "peak_von_mises_stem" in s["units"]["fp_walking"]["at_peak"]
+    for fig in ("von_mises_walking_peak.png", "zones_activities.png"):
+        _png_ok(example1 / "figures" / fig)
+
+
+def test_malformed_scenario_is_rejected_naming_the_key(tmp_path, capsys):
+    assert main(["run", "--set", "time.dtt=0.1", "--out", str(tmp_path / "a"), "-q"]) == 2
+    assert "dtt" in capsys.readouterr().err
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[time]\nt_end = 1.0\ndt = "fast"\n')
+    assert main(["run", str(bad), "--out", str(tmp_path / "b"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "dt" in err and "fast" in err
+    assert not (tmp_path / "b" / "zones.csv").exists()
+
+
+def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
+    """Kill a run (SIGKILL) after two steps, resume it, compare with the uninterrupted run."""
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
+    cmd += [*SHORT_GROWTH, "--set", 'variants=["hf"]', "-q", "--no-figures"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 600
+    try:
+        while time.monotonic() < deadline:
+            coupling = out / "coupling.csv"
+            if coupling.is_file() and len(read_csv(coupling)) >= 2:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
+            time.sleep(0.2)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = len(read_csv(out / "coupling.csv"))
+    assert 2 <= done < 6, "the run must be killed midway"
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
+    _run(["--resume", str(out), "--no-figures"])
+    a = [r for r in read_csv(out / "zones.csv")]
+    b = [r for r in read_csv(example2 / "zones.csv") if r["femur"] == "hf"]
+    assert [(r["step"], r["zone"]) for r in a] == [(r["step"], r["zone"]) for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
+            assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12), (ra, k)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "complete"
+    assert len(read_csv(out / "coupling.csv")) == 6  # no step lost, none repeated
+
+
+@pytest.mark.slow
+def test_example2_full_length_qualitative_findings(tmp_path):
+    """Full example 2 (coarse, t in [0, 7], dt = 0.05): the paper's findings."""
+    out = tmp_path / "full"
+    _run(["example2", "--out", str(out), "--in-process"])
+    s = json.loads((out / "summary.json").read_text())
+    rows = read_csv(out / "zones.csv")
+    hf, fp = s["units"]["hf"], s["units"]["fp"]
+    # stress shielding in the FP calcar
+    assert fp["zones"]["zone4"]["final_rho"] < 0.8 * hf["zones"]["zone3"]["final_rho"]
+    # cortical walls medially and laterally, much denser than the canal
+    for u in (hf, fp):
+        p = u["shaft_profile"]
+        assert p["medial_wall_max_rho"] > 1500 and p["lateral_wall_max_rho"] > 1500
+        assert p["canal_min_rho"] < 0.6 * min(p["medial_wall_max_rho"], p["lateral_wall_max_rho"])
+    # relaxation to equilibrium at the end of each unit load step: the stimulus of the
+    # loaded zones is back near psi* and the density has stopped changing
+    psi_ref = s["scenario"]["biology"]["psi_ref"]
+    for z in ("zone1", "zone3"):
+        zr = {round(r["t"], 6): r for r in rows if r["femur"] == "hf" and r["zone"] == z}
+        for k in range(2, 8):
+            end, before = zr[float(k)], zr[round(k - 0.05, 6)]
+            assert abs(end["stimulus"] - psi_ref) < 0.05 * psi_ref, (z, k, end["stimulus"])
+            assert abs(end["rho"] - before["rho"]) < 0.005 * end["rho"], (z, k)
