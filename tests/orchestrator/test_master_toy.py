@@ -331,3 +331,18 @@ def test_trapezoidal_biology_with_substeps_matches_monolithic():
     res = run_coupled(M, B, TIME, tight(reference="monolithic"), rho0=rho0, reference=ref)
     assert max(s.reference_diff["rho"] for s in res.steps) < 1e-8
     assert max(s.reference_diff["u"] for s in res.steps) < 1e-8
+
+
+@pytest.mark.parametrize(
+    "scheme, order", [("gauss_seidel", "biology_first"), ("jacobi", "mechanics_first")]
+)
+def test_loose_jacobi_and_biology_first_are_first_order_too(scheme, order):
+    errs, hs = [], [0.05, 0.025, 0.0125]
+    for h in hs:
+        tc = TimeConfig(t_end=0.4, dt=h)
+        ref = monolithic_run(tc)
+        res = run(CouplingConfig(mode="loose", scheme=scheme, order=order), time=tc)
+        assert all(s.status == "loose" and s.iterations == 1 for s in res.steps)
+        errs.append(np.max(np.abs(res.final["rho"] - ref.rho[-1])) / 800.0)
+    slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert abs(slope - 1.0) < 0.2, (slope, errs)
