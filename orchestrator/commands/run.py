@@ -118,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     if scenario.output.figures and not args.no_figures:
         from orchestrator.plots import make_figures
+        from orchestrator.results import atomic_write_json
 
         figs = make_figures(out)
         summary["figures"] = [str(p.relative_to(out)) for p in figs]
+        atomic_write_json(out / "summary.json", summary)
     if not args.quiet:
         print(f"results in {out} (run time {summary['run_time_s']:.1f} s)")
     return 0
