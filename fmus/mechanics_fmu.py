@@ -212,11 +212,23 @@ class Mechanics(VectorSlave):
         return True, ""
 
     def extra_state(self) -> dict:
-        """Return the last displacement (empty before initialization)."""
-        return {"u": np.zeros(0) if self.u is None else self.u}
+        """Return the last displacement (empty before initialization).
+
+        Also the anchor (displacement, density) of the solver's current tangent
+        factorization (``factor.u``, ``factor.rho``; empty if none), so that a step
+        after a restore uses the same factorization and repeats bit for bit.
+        """
+        state = {"u": np.zeros(0) if self.u is None else self.u}
+        anchor = (
+            self.solver.factor_anchor()
+            if self.solver is not None
+            else {"u": np.zeros(0), "rho": np.zeros(0)}
+        )
+        state["factor.u"], state["factor.rho"] = anchor["u"], anchor["rho"]
+        return state
 
     def restore_extra_state(self, state) -> None:
-        """Restore the displacement; rebuild the solver if the parameters differ."""
+        """Restore the displacement and the factorization anchor; rebuild the solver if needed."""
         u = np.asarray(state["u"], dtype=float)
         self.u = u.copy() if u.size else None
         if self.mode in ("step", "terminated"):
@@ -225,6 +237,16 @@ class Mechanics(VectorSlave):
                 raise FmuError(
                     f"state displacement has {self.u.size} dofs, the model {self.solver.n_dofs}"
                 )
+            fu = np.asarray(state.get("factor.u", np.zeros(0)), dtype=float)
+            fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
+            if fu.size and fu.shape != (self.solver.n_dofs,):
+                raise FmuError(
+                    f"state factorization anchor has {fu.size} dofs, the model {self.solver.n_dofs}"
+                )
+            try:
+                self.solver.set_factor_anchor({"u": fu, "rho": fr})
+            except ValueError as exc:
+                raise FmuError(f"state factorization anchor: {exc}") from None
 
 
 def _unit(path: str) -> str:

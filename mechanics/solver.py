@@ -29,8 +29,11 @@ from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
 from .errors import BoundaryError, DensityError, MaterialError, NewtonConvergenceError
 from .materials import Response, neo_hookean, saint_venant_kirchhoff
 from .mesh import BONE_REGIONS, TaggedMesh
-from .newton import NewtonResult, StepFailure, newton_solve
+from .newton import FactorCache, NewtonResult, StepFailure, newton_solve
 from .projection import NodalP1, p1_at_quadrature
+
+#: Linear-solver strategies of :class:`MechanicsSolver` (see ``linear_solver``).
+LINEAR_SOLVERS = ("reuse", "newton", "plain")
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -104,9 +107,32 @@ class MechanicsSolver:
         Dof indices without / with a Dirichlet condition (u = 0).
     zone_node_weights
         zone -> (N,) ``int_zone phi_i dA`` (mm^2; vertices outside bone get none).
+    factor_cache
+        The :class:`~mechanics.newton.FactorCache` kept between solves (``None``
+        with ``linear_solver="plain"``).
+
+    Other Parameters
+    ----------------
+    linear_solver
+        ``"reuse"`` (default): symmetric-mode SuperLU factorization kept between
+        Newton iterations and solves (chord iterations, refactorized when they
+        contract slowly; the first solve is full Newton); ``"newton"``: full
+        Newton with the symmetric-mode factorization, a new one every iteration;
+        ``"plain"``: full Newton with ``spsolve`` (partial pivoting), the reference.
+        All three converge to the same tolerance (:mod:`mechanics.newton`).
     """
 
-    def __init__(self, tmesh: TaggedMesh, config: MechanicsConfig | None = None) -> None:
+    def __init__(
+        self,
+        tmesh: TaggedMesh,
+        config: MechanicsConfig | None = None,
+        *,
+        linear_solver: str = "reuse",
+    ) -> None:
+        if linear_solver not in LINEAR_SOLVERS:
+            raise ValueError(f"linear_solver={linear_solver!r} is not one of {LINEAR_SOLVERS}")
+        self.linear_solver = linear_solver
+        self.factor_cache = None if linear_solver == "plain" else FactorCache()
         config = MechanicsConfig() if config is None else config
         self.tmesh, self.config = tmesh, config
         tmesh.validate()
@@ -514,6 +540,16 @@ class MechanicsSolver:
             data = self._K.data(self._element_stiffness(A))[self._free_sel]
             return r, sp.csr_matrix((data, ind, ptr), shape=shp)
 
+        def residual(u: np.ndarray, s: float) -> np.ndarray:
+            P, _ = self._stress(u, rho, False)
+            return self._assemble_vector(P) - s * f_ext
+
+        cache = self.factor_cache
+        if cache is not None:
+            cache.context = rho
+            if self.linear_solver == "newton":
+                cache.clear()
+
         f_norm = float(np.linalg.norm(f_ext[free]))
         if u_fixed is not None:
             # Scale of the reactions of the prescribed motion for the relative test.
@@ -527,10 +563,47 @@ class MechanicsSolver:
             f_norm,
             self.config.newton,
             length_scale=float(np.ptp(self.mesh.p, axis=1).max()),
+            cache=cache,
+            residual=None if cache is None else residual,
         )
         if raise_on_failure and not res.converged:
             raise NewtonConvergenceError(f"mechanics Newton failed: {res.message}", res)
         return MechanicsSolution(u=u, newton=res)
+
+    def factor_anchor(self) -> dict[str, np.ndarray]:
+        """Anchor of the current tangent factorization: ``{"u", "rho"}`` (empty if none).
+
+        Part of a state that must repeat bit for bit after a rollback (the FMU
+        state): give it back to :meth:`set_factor_anchor`.
+        """
+        a = None if self.factor_cache is None else self.factor_cache.anchor
+        if a is None:
+            return {"u": np.zeros(0), "rho": np.zeros(0)}
+        return {"u": a[0].copy(), "rho": a[1].copy()}
+
+    def set_factor_anchor(self, anchor: dict[str, np.ndarray] | None) -> None:
+        """Select the factorization at ``anchor`` (from :meth:`factor_anchor`).
+
+        A kept factorization with that anchor is selected; otherwise the tangent is
+        assembled and factorized there. An empty anchor deselects (the next solve is
+        full Newton). No effect with ``linear_solver="plain"``.
+        """
+        cache = self.factor_cache
+        if cache is None:
+            return
+        u = np.asarray(anchor["u"], dtype=float) if anchor else np.zeros(0)
+        rho = np.asarray(anchor["rho"], dtype=float) if anchor else np.zeros(0)
+        if u.size == 0:
+            cache.clear()
+            return
+        u, rho = self._check_u(u), self.check_density(rho)
+        if cache.select(cache.anchor_key(u, rho)):
+            return
+        _, A = self._stress_or_raise(u, rho, True)
+        ind, ptr, shp = self._free_csr
+        data = self._K.data(self._element_stiffness(A))[self._free_sel]
+        cache.context = rho
+        cache.factor(sp.csr_matrix((data, ind, ptr), shape=shp), u)
 
     def _reaction_scale(self, fixed_vals: np.ndarray, rho: np.ndarray) -> np.ndarray:
         u = np.zeros(self.n_dofs)
