@@ -163,10 +163,18 @@ class MechanicsParticipant:
         return {"psi": self.psi.copy(), "u": self.u.copy()}
 
     def save_state(self) -> Any:  # noqa: D102
-        return (self.rho.copy(), self.u.copy(), self.psi.copy())
+        state = (self.rho.copy(), self.u.copy(), self.psi.copy())
+        if self.warm_start == "state" and hasattr(self.solver, "factor_anchor"):
+            # the solver's factorization anchor is part of the state (as in the FMU), so
+            # a rolled-back step repeats bit for bit; two more arrays
+            anchor = self.solver.factor_anchor()
+            state += (anchor["u"], anchor["rho"])
+        return state
 
     def restore_state(self, state: Any) -> None:  # noqa: D102
-        self.rho, self.u, self.psi = (a.copy() for a in state)
+        self.rho, self.u, self.psi = (np.array(a, dtype=float) for a in state[:3])
+        if len(state) == 5:
+            self.solver.set_factor_anchor({"u": state[3], "rho": state[4]})
 
     def terminate(self) -> None:  # noqa: D102
         pass

@@ -1,0 +1,268 @@
+"""Benchmark of example 2 (growth) against the issue-8 targets, all ratios from one run.
+
+For each femur (HF, FP) at one mesh size, over the first ``--steps`` macro steps of
+the example-2 scenario (dt = 0.05, Gauss-Seidel mechanics first, IQN-ILS, relative
+tolerance 1e-6 on rho and psi, as ``orchestrator/scenarios/example2.toml``):
+
+- one sparse factorization of the free-dof tangent of that mesh (the yardstick:
+  symmetric-mode SuperLU, the fastest factorization of the default install; with
+  ``--plain-factor`` also SuperLU with partial pivoting, what ``spsolve`` does);
+- the coupled run in process (``MechanicsParticipant`` + ``BiologyParticipant``);
+- the same run through the FMUs (built once, build time not counted; ``--no-fmu``
+  skips it);
+- the monolithic reference on the same steps (``--no-mono`` skips it);
+
+and prints time per step, time per step / one factorization, FMU / in-process,
+staggered / monolithic, the extrapolated wall time of the whole study (140 steps,
+both femurs) and the peak memory (``resource.getrusage``). ``--scaling`` also times
+the in-process run at coarse, medium and paper size (HF) and fits the exponent of
+time per step against the number of DOF.
+
+Usage::
+
+    python benchmarks/bench_example2.py --size medium --steps 3          # ~2 min
+    python benchmarks/bench_example2.py --size paper --steps 6 --scaling  # the README figures
+
+The first step of a run includes the full-Newton start (no factorization to reuse
+yet); "per step" figures are the mean over all steps, and also over steps 2.. .
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import resource
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import scipy
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from mechanics.activities import load_at
+from mechanics.geometry import load_geometry
+from mechanics.newton import FactorCache
+from mechanics.solver import MechanicsSolver
+from orchestrator.coupling import TimeConfig, run_coupled
+from orchestrator.monolithic import MonolithicConfig, MonolithicSolver
+from orchestrator.participants import (
+    BiologyParticipant,
+    MechanicsParticipant,
+    biology_fmu,
+    mechanics_fmu,
+)
+from orchestrator.scenario import load_scenario
+
+FULL_STEPS = 140  # t in [0, 7], dt = 0.05
+
+
+def peak_mb() -> float:
+    """Peak resident memory of this process (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def factor_time(solver: MechanicsSolver, rho: np.ndarray, plain: bool) -> dict[str, float]:
+    """Time of one factorization of the free-dof tangent at u = 0."""
+    f = solver.free_dofs
+    K = sp.csc_matrix(solver.tangent(np.zeros(solver.n_dofs), rho)[f][:, f])
+    out = {}
+    t0 = time.perf_counter()
+    cache = FactorCache()
+    cache.factor(K)
+    out["symmetric"] = time.perf_counter() - t0
+    out["lu_nnz"] = float(cache.lu.L.nnz + cache.lu.U.nnz)
+    b = np.ones(K.shape[0])
+    t0 = time.perf_counter()
+    cache.solve(b)
+    out["solve"] = time.perf_counter() - t0
+    del cache
+    if plain:
+        t0 = time.perf_counter()
+        spla.splu(K, permc_spec="MMD_AT_PLUS_A")
+        out["plain"] = time.perf_counter() - t0
+    return out
+
+
+def coupled(sc, mech, bio, rho0, n_steps: int):
+    """Run the coupled problem for n_steps; (result, seconds per step list)."""
+    tc = TimeConfig(t_end=n_steps * sc.time.dt, dt=sc.time.dt)
+    stamps = [time.perf_counter()]
+    res = run_coupled(
+        mech,
+        bio,
+        tc,
+        sc.coupling,
+        rho0=rho0,
+        rho_ref=float(sc.biology.rho_ref),
+        progress=lambda rec: stamps.append(time.perf_counter()),
+    )
+    return res, np.diff(stamps)
+
+
+def one_variant(sc, variant: str, a, fmu_root: Path) -> dict:
+    sv = replace(sc, geometry=replace(sc.geometry, variant=variant))
+    tmesh = load_geometry(sv.geometry)
+    solver = MechanicsSolver(tmesh, sv.mechanics)
+    rho0 = np.full(solver.n_coupling, float(sv.biology.rho_ref))
+
+    def load(t: float) -> tuple[float, float]:
+        f, ang = load_at(t, sv.loads)
+        return float(f), float(ang)
+
+    out = {"variant": variant, "dofs": solver.n_dofs, "N": solver.n_coupling}
+    out["fact"] = factor_time(solver, rho0, a.plain_factor)
+
+    mech = MechanicsParticipant(solver, load, rho0)
+    bio = BiologyParticipant(sv.biology, rho0)
+    res, dts = coupled(sv, mech, bio, rho0, a.steps)
+    out["inproc"] = dts
+    out["iters"] = res.iterations
+    rho_ip = res.final["rho"]
+
+    if a.fmu:
+        from fmus.build import build_model_fmus
+
+        d = fmu_root / variant
+        t0 = time.perf_counter()
+        paths = build_model_fmus(tmesh, sv.mechanics, sv.biology, d)
+        out["fmu_build"] = time.perf_counter() - t0
+        fm = mechanics_fmu(str(paths["Mechanics"]), load)
+        fb = biology_fmu(str(paths["Biology"]))
+        try:
+            res_f, dts_f = coupled(sv, fm, fb, rho0, a.steps)
+        finally:
+            fm.terminate()
+            fb.terminate()
+        out["fmu"] = dts_f
+        out["fmu_iters"] = res_f.iterations
+        out["fmu_vs_inproc_rho"] = float(np.max(np.abs(res_f.final["rho"] - rho_ip)))
+
+    if a.mono:
+        mono = MonolithicSolver(
+            MechanicsSolver(tmesh, sv.mechanics),
+            sv.biology,
+            load,
+            rho0,
+            config=MonolithicConfig(tol=1e-8),
+        )
+        mdts = []
+        for s in res.steps:
+            t0 = time.perf_counter()
+            ms = mono.advance(s.t, s.H)
+            mdts.append(time.perf_counter() - t0)
+        out["mono"] = np.array(mdts)
+        out["mono_vs_gs_rho"] = float(np.max(np.abs(ms.rho - rho_ip)) / sv.biology.rho_ref)
+    out["peak_mb"] = peak_mb()
+    return out
+
+
+def per_step(dts: np.ndarray) -> tuple[float, float]:
+    """Mean over all steps, mean over steps 2.. (NaN with one step)."""
+    return float(np.mean(dts)), float(np.mean(dts[1:])) if dts.size > 1 else float("nan")
+
+
+def scaling(sc, steps: int) -> list[tuple[str, int, float]]:
+    rows = []
+    for size in ("coarse", "medium", "paper"):
+        sv = replace(sc, geometry=replace(sc.geometry, variant="hf", size=size))
+        solver = MechanicsSolver(load_geometry(sv.geometry), sv.mechanics)
+        rho0 = np.full(solver.n_coupling, float(sv.biology.rho_ref))
+
+        def load(t: float, sv=sv) -> tuple[float, float]:
+            f, ang = load_at(t, sv.loads)
+            return float(f), float(ang)
+
+        _, dts = coupled(
+            sv,
+            MechanicsParticipant(solver, load, rho0),
+            BiologyParticipant(sv.biology, rho0),
+            rho0,
+            steps,
+        )
+        rows.append((size, solver.n_dofs + solver.n_coupling, per_step(dts)[0]))
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--size", default="paper", choices=("coarse", "medium", "paper"))
+    ap.add_argument("--variants", default="hf,fp")
+    ap.add_argument("--steps", type=int, default=4, help="macro steps from t = 0")
+    ap.add_argument("--no-fmu", dest="fmu", action="store_false")
+    ap.add_argument("--no-mono", dest="mono", action="store_false")
+    ap.add_argument("--plain-factor", action="store_true")
+    ap.add_argument("--scaling", action="store_true")
+    ap.add_argument("--scaling-steps", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=None, help="directory for the FMUs")
+    a = ap.parse_args(argv)
+    sc = load_scenario("example2", [f"geometry.size={a.size}"])
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__};"
+        f" {platform.machine()}, {os.cpu_count()} cpus, load average "
+        f"{os.getloadavg()[0]:.1f}"
+    )
+    print(
+        f"example 2, {a.size} mesh, first {a.steps} steps of dt={sc.time.dt}; "
+        f"coupling {sc.coupling.scheme} {sc.coupling.acceleration}, "
+        + ", ".join(f"{m.label} < {m.tol:g}" for m in sc.coupling.measures)
+    )
+    fmu_root = a.out or Path(tempfile.mkdtemp(prefix="bench_example2_"))
+    total_ip = total_fmu = 0.0
+    for v in a.variants.split(","):
+        r = one_variant(sc, v, a, fmu_root)
+        f = r["fact"]
+        ip, ip2 = per_step(r["inproc"])
+        print(f"\n[{v}] {r['dofs']} displacement DOF + {r['N']} density DOF")
+        line = f"  one factorization (symmetric SuperLU): {f['symmetric']:.2f} s"
+        line += f", LU nnz {f['lu_nnz']:.3g}, one solve {f['solve']:.3f} s"
+        if "plain" in f:
+            line += f"; with partial pivoting (spsolve's): {f['plain']:.2f} s"
+        print(line)
+        print(
+            f"  in-process GS: {ip:.2f} s/step (steps 2..: {ip2:.2f}), coupling iterations "
+            f"{r['iters'].tolist()}; per step / factorization = {ip / f['symmetric']:.2f} "
+            f"(steps 2..: {ip2 / f['symmetric']:.2f})"
+        )
+        total_ip += ip2 if np.isfinite(ip2) else ip
+        if "fmu" in r:
+            fm, fm2 = per_step(r["fmu"])
+            print(
+                f"  FMU GS:        {fm:.2f} s/step (steps 2..: {fm2:.2f}), coupling iterations "
+                f"{r['fmu_iters'].tolist()}; FMU / in-process = {fm / ip:.2f} "
+                f"(steps 2..: {fm2 / ip2:.2f}); per step / factorization = "
+                f"{fm / f['symmetric']:.2f}; max |rho_FMU - rho_inproc| = "
+                f"{r['fmu_vs_inproc_rho']:.2e} kg/m3 (FMU build {r['fmu_build']:.1f} s)"
+            )
+            total_fmu += fm2 if np.isfinite(fm2) else fm
+        if "mono" in r:
+            mo, mo2 = per_step(r["mono"])
+            print(
+                f"  monolithic:    {mo:.2f} s/step (steps 2..: {mo2:.2f}); staggered / "
+                f"monolithic = {ip / mo:.2f} (steps 2..: {ip2 / mo2:.2f}); "
+                f"max |rho_GS - rho_mono| / rho* = {r['mono_vs_gs_rho']:.2e}"
+            )
+        print(f"  peak memory so far: {r['peak_mb']:.0f} MB")
+    print(
+        f"\nwhole study extrapolated ({FULL_STEPS} steps x {len(a.variants.split(','))} femurs, "
+        f"steps 2.. rate): in process {total_ip * FULL_STEPS / 60:.1f} min"
+        + (f", through the FMUs {total_fmu * FULL_STEPS / 60:.1f} min" if a.fmu else "")
+    )
+    if a.scaling:
+        rows = scaling(sc, a.scaling_steps)
+        x = np.log([r[1] for r in rows])
+        y = np.log([r[2] for r in rows])
+        k = np.polyfit(x, y, 1)[0]
+        print("\nscaling (HF, in process, mean over the first steps):")
+        for size, dof, t in rows:
+            print(f"  {size:7s} {dof:8d} DOF  {t:7.2f} s/step")
+        print(f"  fitted exponent: time per step ~ DOF^{k:.2f}")
+    print(f"\npeak memory (ru_maxrss): {peak_mb():.0f} MB")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
