@@ -15,6 +15,23 @@
  * instance is marked dead and never touched again (no use-after-free in the wrapper).
  * It also loads libpython with RTLD_GLOBAL when the host has no Python of its own
  * (BONE_COSIM_LIBPYTHON, else the path baked in at build time).
+ *
+ * Process exit: the wrapper keeps its interpreter guard in a namespace-scope
+ * std::shared_ptr<PyState> and also resets it from an ELF destructor
+ * (onLibraryUnload -> finalizePythonInterpreter: pyState = nullptr). At exit() the
+ * C++ static destructor (a __cxa_atexit handler) runs first and frees the PyState
+ * control block, then _dl_fini runs the ELF destructor, which releases the freed
+ * block a second time: a write into freed heap memory at every process exit (valgrind:
+ * "Invalid read ... in finalizePythonInterpreter ... block of size 128 free'd"),
+ * which aborts the host ("corrupted double-linked list") when that chunk sits in a
+ * malloc bin. The shim therefore pins itself (RTLD_NODELETE) and registers an atexit
+ * handler after the wrapper is loaded, so it runs before the wrapper's static
+ * destructor and calls finalizePythonInterpreter() while the shared_ptr is alive;
+ * both later teardown steps then see an empty pointer.
+ *
+ * Log messages: the wrapper passes its text as the format with no arguments, so the
+ * shim never formats it (a stray conversion in an exception text would read bogus
+ * varargs); it only undoes "%%" (fmus.base escapes '%' that way).
  */
 #define _GNU_SOURCE
 #include <dlfcn.h>
@@ -41,6 +58,7 @@ typedef struct {
 
 static void* g_lib = NULL;
 static char g_error[1024] = "";
+static void (*g_wrapper_finalize)(void) = NULL;
 
 #define X(fn) static fn##TYPE* p_##fn = NULL;
 #define FMI2_ALL(X) \
@@ -53,6 +71,28 @@ static char g_error[1024] = "";
     X(fmi2DoStep) X(fmi2GetRealStatus)
 FMI2_ALL(X)
 #undef X
+
+/* atexit handler: tear the wrapper's PyState down in the right order (see top). */
+static void release_wrapper_at_exit(void)
+{
+    void (*fin)(void) = g_wrapper_finalize;
+    g_wrapper_finalize = NULL;
+    if (fin) fin();
+}
+
+/* Called once the wrapper is loaded (its static constructors have run, so its
+ * static destructor is already registered and our later handler runs before it).
+ * The shim is pinned so that the handler stays mapped after a host's dlclose and is
+ * not run by dlclose (that would finalize an embedded interpreter mid-process). */
+static void arrange_wrapper_teardown(void* lib, const char* self_path)
+{
+    void (*fin)(void) = NULL;
+    *(void**)(&fin) = dlsym(lib, "finalizePythonInterpreter");
+    if (!fin) return; /* another wrapper version: nothing to order */
+    if (!dlopen(self_path, RTLD_NOW | RTLD_NOLOAD | RTLD_NODELETE)) return;
+    g_wrapper_finalize = fin;
+    if (atexit(release_wrapper_at_exit) != 0) g_wrapper_finalize = NULL;
+}
 
 static int load_inner(void)
 {
@@ -87,7 +127,20 @@ static int load_inner(void)
     FMI2_ALL(X)
 #undef X
     g_lib = lib;
+    arrange_wrapper_teardown(lib, info.dli_fname);
     return 1;
+}
+
+/* Copy a wrapper log message: "%%" -> "%", every other character as is. */
+static void copy_message(char* buf, size_t n, const char* message)
+{
+    size_t j = 0;
+    if (!message) message = "";
+    for (size_t i = 0; message[i] && j + 1 < n; ++i) {
+        if (message[i] == '%' && message[i + 1] == '%') ++i;
+        buf[j++] = message[i];
+    }
+    buf[j] = '\0';
 }
 
 static void shim_logger(fmi2ComponentEnvironment env, fmi2String instanceName,
@@ -95,10 +148,8 @@ static void shim_logger(fmi2ComponentEnvironment env, fmi2String instanceName,
 {
     Shim* s = (Shim*)env;
     char buf[8192];
-    va_list ap;
-    va_start(ap, message);
-    vsnprintf(buf, sizeof buf, message ? message : "", ap);
-    va_end(ap);
+    copy_message(buf, sizeof buf, message); /* the wrapper passes no varargs */
+    if (!s) return;
     if (status > s->worst) s->worst = status;
     if (s->host.logger && (s->host_logging || status >= fmi2Warning)) {
         s->host.logger(s->host.componentEnvironment, instanceName ? instanceName : s->name,
