@@ -154,6 +154,16 @@ def _restore_bytes(p: Any, data: bytes) -> None:
     p.restore_state(arrays)
 
 
+def _u_from_state(data: bytes, n_dofs: int) -> np.ndarray | None:
+    """The displacement stored in a Mechanics FMU state (None if it is not there)."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            u = np.array(z["u"], dtype=float) if "u" in z.files else None
+    except (ValueError, OSError, KeyError):
+        return None
+    return u if u is not None and u.shape == (n_dofs,) else None
+
+
 class _ZoneProbe:
     """Zone von Mises and strain of the mechanics participant's current solution."""
 
@@ -463,11 +473,18 @@ class _Run:
         return load
 
     def _post(self, femur, mech, rho, load, t, u_prev):
-        """Displacement and solver outputs at time t (solved in process for an FMU)."""
+        """Displacement and solver outputs at time t.
+
+        The Mechanics FMU has no displacement output: its displacement is read from its
+        serialized FMU state (``.npz`` with the slave's ``u``, see :mod:`fmus.base`), or,
+        if that fails, solved again in process from the last known displacement.
+        """
         if _is_fmu(mech):
-            f, a = load(t)
-            sol = femur.solver.solve(rho, f, angle_deg=a, u0=u_prev)
-            u = np.asarray(sol.u)
+            u = _u_from_state(_state_bytes(mech), femur.solver.n_dofs)
+            if u is None:
+                f, a = load(t)
+                sol = femur.solver.solve(rho, f, angle_deg=a, u0=u_prev)
+                u = np.asarray(sol.u)
         else:
             u = mech.u
         return u, femur.solver.outputs(u, rho)

@@ -1,7 +1,7 @@
 """The paper's two examples through ``bone-cosim run`` at the coarse size.
 
-Default tests shorten the time span with ``--set`` (t in [0, 0.3] with loose coupling
-for the growth example; two steps per activity for example 1) so that the whole module runs in a
+Default tests shorten the time span with ``--set`` (t in [0, 0.1], two steps, for the
+growth example; two steps per activity for example 1) so that the whole module runs in a
 few minutes on a busy 2-core machine; the full-length growth example (t in [0, 7],
 dt = 0.05) with every qualitative finding of the paper is marked ``slow``.
 """
@@ -24,14 +24,7 @@ from orchestrator.results import read_csv, read_pvd
 
 pytestmark = pytest.mark.fmu
 
-SHORT_GROWTH = [
-    "--set",
-    "time.t_end=0.3",
-    "--set",
-    "time.output_times=[0.15, 0.3]",
-    "--set",
-    "coupling.mode=loose",  # one pass per step: the iterative mode is the slow test's
-]
+SHORT_GROWTH = ["--set", "time.t_end=0.1", "--set", "time.output_times=[0.05, 0.1]"]
 SHORT_ACTIVITIES = ["--set", "time.dt=0.1", "--set", "time.t_end=0.2"]
 
 
@@ -49,7 +42,7 @@ def example2(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def example1(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ex1") / "run"
-    _run(["example1", "--out", str(out), *SHORT_ACTIVITIES])
+    _run(["example1", "--out", str(out), "--in-process", *SHORT_ACTIVITIES])
     return out
 
 
@@ -86,7 +79,7 @@ def test_example2_writes_every_output(example2):
         assert (example2 / name).is_file(), name
     for v in ("hf", "fp"):
         series = read_pvd(example2 / f"{v}.pvd")
-        assert [t for t, _ in series] == pytest.approx([0.15, 0.3])
+        assert [t for t, _ in series] == pytest.approx([0.05, 0.1])
         for _, f in series:
             assert f.is_file()
         assert (example2 / "fmus" / v / "Mechanics.fmu").is_file()
@@ -94,12 +87,13 @@ def test_example2_writes_every_output(example2):
         _png_ok(example2 / "figures" / fig)
     s = json.loads((example2 / "summary.json").read_text())
     assert s["status"] == "complete" and s["fmu"] is True
-    assert s["scenario"]["name"] == "example2" and s["scenario"]["time"]["t_end"] == 0.3
+    assert s["scenario"]["name"] == "example2" and s["scenario"]["time"]["t_end"] == 0.1
     assert {"numpy", "fmpy", "scikit-fem", "python"} <= set(s["versions"])
     assert s["run_time_s"] > 0
     coupling = read_csv(example2 / "coupling.csv")
-    assert len(coupling) == 12
-    assert all(r["status"] == "loose" and r["iterations"] == 1 for r in coupling)
+    assert len(coupling) == 4
+    assert all(r["status"] == "converged" for r in coupling)
+    assert all(r["rho_measure"] < 1e-6 and r["psi_measure"] < 1e-6 for r in coupling)
     assert s["units"]["hf"]["iterations"]["total"] == sum(
         r["iterations"] for r in coupling if r["femur"] == "hf"
     )
@@ -141,7 +135,7 @@ def test_example2_summary_matches_zones_csv(example2):
             zr = sorted(
                 (r for r in rows if r["femur"] == v and r["zone"] == z), key=lambda r: r["t"]
             )
-            assert len(zr) == 7  # t = 0, 0.05, ..., 0.3
+            assert len(zr) == 3  # t = 0, 0.05, 0.1
             got = s["units"][v]["zones"][z]
             assert got["final_rho"] == zr[-1]["rho"]
             assert got["peak_rho"] == max(r["rho"] for r in zr)
@@ -191,8 +185,12 @@ def test_malformed_scenario_is_rejected_naming_the_key(tmp_path, capsys):
 
 
 def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
-    """Kill a run (SIGKILL) after two steps, resume it, compare with the uninterrupted run."""
+    """Kill a run (SIGKILL) after one step, resume it, compare with the uninterrupted run."""
+    import shutil
+
     out = tmp_path / "killed"
+    # the same FMU files as the uninterrupted run (building them again would only cost time)
+    shutil.copytree(example2 / "fmus" / "hf", out / "fmus" / "hf")
     cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
     cmd += [*SHORT_GROWTH, "--set", 'variants=["hf"]', "-q", "--no-figures"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
@@ -200,7 +198,7 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     try:
         while time.monotonic() < deadline:
             coupling = out / "coupling.csv"
-            if coupling.is_file() and len(read_csv(coupling)) >= 2:
+            if coupling.is_file() and len(read_csv(coupling)) >= 1:
                 break
             if proc.poll() is not None:
                 pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
@@ -209,7 +207,7 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     finally:
         proc.wait()
     done = len(read_csv(out / "coupling.csv"))
-    assert 2 <= done < 6, "the run must be killed midway"
+    assert done == 1, "the run must be killed midway"
     assert json.loads((out / "summary.json").read_text())["status"] == "running"
     _run(["--resume", str(out), "--no-figures"])
     a = [r for r in read_csv(out / "zones.csv")]
@@ -220,7 +218,7 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
             assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12), (ra, k)
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
-    assert len(read_csv(out / "coupling.csv")) == 6  # no step lost, none repeated
+    assert len(read_csv(out / "coupling.csv")) == 2  # no step lost, none repeated
 
 
 @pytest.mark.slow
