@@ -198,8 +198,15 @@ def main(argv=None) -> int:
     ap.add_argument("--scaling", action="store_true")
     ap.add_argument("--scaling-steps", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None, help="directory for the FMUs")
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="scenario override, e.g. coupling.reuse=8 (repeatable)",
+    )
     a = ap.parse_args(argv)
-    sc = load_scenario("example2", [f"geometry.size={a.size}"])
+    sc = load_scenario("example2", [f"geometry.size={a.size}", *a.set])
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__};"
         f" {platform.machine()}, {os.cpu_count()} cpus, load average "
@@ -207,7 +214,8 @@ def main(argv=None) -> int:
     )
     print(
         f"example 2, {a.size} mesh, first {a.steps} steps of dt={sc.time.dt}; "
-        f"coupling {sc.coupling.scheme} {sc.coupling.acceleration}, "
+        f"coupling {sc.coupling.scheme} {sc.coupling.acceleration} (reuse "
+        f"{sc.coupling.reuse}, extrapolation {sc.coupling.extrapolation}), "
         + ", ".join(f"{m.label} < {m.tol:g}" for m in sc.coupling.measures)
     )
     fmu_root = a.out or Path(tempfile.mkdtemp(prefix="bench_example2_"))

@@ -243,6 +243,12 @@ class Mechanics(VectorSlave):
                 raise FmuError(
                     f"state factorization anchor has {fu.size} dofs, the model {self.solver.n_dofs}"
                 )
+            if fu.size == 0:
+                # no factorization yet in that state (e.g. the unloaded initial state):
+                # factorize at the state itself, a deterministic choice that repeated
+                # restores of the same state find kept (full Newton every time otherwise)
+                fu = np.zeros(self.solver.n_dofs) if self.u is None else self.u.copy()
+                fr = self.array("rho").copy()
             try:
                 self.solver.set_factor_anchor({"u": fu, "rho": fr})
             except ValueError as exc:

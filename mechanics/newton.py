@@ -185,6 +185,15 @@ class FactorCache:
         return lu.solve(b)
 
 
+def _norm(x: np.ndarray) -> float:
+    """2-norm without BLAS.
+
+    ``np.linalg.norm`` calls BLAS ``dot``, whose threads cost milliseconds per call
+    on a busy two-core machine (measured: most of a coarse-mesh coupling run).
+    """
+    return float(np.sqrt(np.einsum("i,i->", x, x)))
+
+
 #: Relative increment regarded as round-off.
 _ROUNDOFF = 1e-12
 
@@ -223,18 +232,18 @@ def _newton_run(
         except StepFailure as exc:
             return u, False, res_hist, inc_hist, f"inadmissible state: {exc}"
         rf = r[free]
-        res = float(np.linalg.norm(rf))
+        res = _norm(rf)
         res_hist.append(res)
         if not np.isfinite(res):
             return u, False, res_hist, inc_hist, "non-finite residual"
         inc_ok = (
             it == 0
-            or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * float(np.linalg.norm(u[free]))
+            or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * _norm(u[free])
             or res <= cfg.atol
         )
         if res <= tol and inc_ok:
             return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
-        floor = _ROUNDOFF * (float(np.linalg.norm(u[free])) + length_scale * np.sqrt(free.size))
+        floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
         if it >= 2 and inc_hist[-1] <= floor:
             # The increment is at round-off: no further progress is possible (the
             # residual floor of a finite-strain formulation is ~eps * mu * area).
@@ -261,7 +270,7 @@ def _newton_run(
         if not np.all(np.isfinite(du)):
             return u, False, res_hist, inc_hist, "non-finite increment (singular tangent?)"
         u[free] += du
-        inc_hist.append(float(np.linalg.norm(du)))
+        inc_hist.append(_norm(du))
     return u, False, res_hist, inc_hist, f"no convergence in {cfg.max_iter} iterations"
 
 

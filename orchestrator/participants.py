@@ -174,7 +174,10 @@ class MechanicsParticipant:
     def restore_state(self, state: Any) -> None:  # noqa: D102
         self.rho, self.u, self.psi = (np.array(a, dtype=float) for a in state[:3])
         if len(state) == 5:
-            self.solver.set_factor_anchor({"u": state[3], "rho": state[4]})
+            fu, fr = np.asarray(state[3]), np.asarray(state[4])
+            if fu.size == 0:  # no factorization in that state: factorize at it (as the FMU)
+                fu, fr = self.u, self.rho
+            self.solver.set_factor_anchor({"u": fu, "rho": fr})
 
     def terminate(self) -> None:  # noqa: D102
         pass
