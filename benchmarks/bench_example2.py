@@ -230,6 +230,11 @@ def main(argv=None) -> int:
         if "plain" in f:
             line += f"; with partial pivoting (spsolve's): {f['plain']:.2f} s"
         print(line)
+        its = int(r["iters"].sum())
+        print(
+            f"  in-process GS: {r['inproc'].sum() / its:.3f} s per coupling iteration "
+            f"({its} iterations), {r['inproc'].sum() / its / f['symmetric']:.2f} factorizations"
+        )
         print(
             f"  in-process GS: {ip:.2f} s/step (steps 2..: {ip2:.2f}), coupling iterations "
             f"{r['iters'].tolist()}; per step / factorization = {ip / f['symmetric']:.2f} "
@@ -246,6 +251,8 @@ def main(argv=None) -> int:
                 f"{r['fmu_vs_inproc_rho']:.2e} kg/m3 (FMU build {r['fmu_build']:.1f} s)"
             )
             total_fmu += fm2 if np.isfinite(fm2) else fm
+            fits = int(r["fmu_iters"].sum())
+            print(f"  FMU GS:        {r['fmu'].sum() / fits:.3f} s per coupling iteration")
         if "mono" in r:
             mo, mo2 = per_step(r["mono"])
             print(

@@ -12,7 +12,7 @@ with ``psi(u)`` the lumped nodal projection of psi_neo. Newton on
     [[ K_ff                    , dR_u/drho [free, :] ],
      [ diag(dr/dpsi) dpsi/du[:, free], diag(dr/drho) ]]
 
-assembled with :func:`scipy.sparse.bmat` and solved with ``spsolve``. The
+assembled with :func:`scipy.sparse.bmat` and solved by sparse LU (SuperLU). The
 predictor is one staggered pass (mechanics at the old density, then the
 biology step), which keeps the finite-strain Newton inside its basin on the
 first step; a backtracking line search on the scaled residual guards the rest.
@@ -219,7 +219,7 @@ class MonolithicSolver:
         while not converged and it < cfg.max_iter:
             it += 1
             J = self.jacobian(u, rho, H)
-            dz = spla.spsolve(J, -np.concatenate([Ru, rb]))
+            dz = _solve(J, -np.concatenate([Ru, rb]))
             if not np.all(np.isfinite(dz)):
                 raise MonolithicError(f"monolithic step t={t:g}, H={H:g}: singular Jacobian")
             s = 1.0
@@ -256,6 +256,26 @@ class MonolithicSolver:
             residual_norms=tuple(norms),
             converged=True,
         )
+
+
+def _solve(J: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
+    """Sparse LU solve of the (structurally symmetric) Jacobian.
+
+    SuperLU with MMD on J^T + J and diagonal pivots preferred (threshold 1e-3):
+    the same answer as ``spsolve`` (COLAMD, partial pivoting) to round-off, about
+    2 times faster at 50k unknowns (benchmarks/bench_example2.py). A singular
+    factor gives NaNs (the caller reports a singular Jacobian).
+    """
+    try:
+        lu = spla.splu(
+            sp.csc_matrix(J),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=1e-3,
+            options={"SymmetricMode": True},
+        )
+    except RuntimeError:
+        return np.full(b.shape, np.nan)
+    return lu.solve(b)
 
 
 @dataclass(kw_only=True)
