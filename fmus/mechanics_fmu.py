@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from fmus import config_bridge
-from fmus.base import FmuError, VectorSlave
+from fmus.base import FmuError, VectorSlave, guarded
 
 
 def load_tagged_mesh(path: Path):
@@ -131,6 +131,16 @@ class Mechanics(VectorSlave):
         for k in self._int_params:
             self.add_integer(k, description=f"MechanicsConfig.{k}", start=leaves[k], minimum=1)
         self.finalize_variables()
+        # outputs other than psi and newton_iterations are computed on demand after a
+        # step (a coupling iteration reads only psi; the post-processing costs about a
+        # quarter of a chord Newton solve at paper size)
+        self._lazy = np.ones(self._values.size, dtype=bool)
+        for name in ("psi", "newton_iterations"):
+            self._lazy[self._slices[name]] = False
+        for spec in self._real_specs:
+            if spec.causality != "output":
+                self._lazy[self._slices[spec.name]] = False
+        self._pending: tuple[np.ndarray, np.ndarray] | None = None
         self.solver = None
         self._solver_key = None
         self._tmesh = None
@@ -179,9 +189,9 @@ class Mechanics(VectorSlave):
             raise FmuError(str(exc)) from None
         return sol
 
-    def _set_outputs(self, u: np.ndarray, iterations: int) -> None:
+    def _set_outputs(self, u: np.ndarray, iterations: int, rho: np.ndarray | None = None) -> None:
         s = self.solver
-        out = s.outputs(u, self.array("rho").copy())
+        out = s.outputs(u, self.array("rho").copy() if rho is None else rho)
         self.set_array("psi", out["psi_nodal"])
         for z in self.zone_names:
             self.set_array(f"{z}.von_mises", out["zone_von_mises"][z])
@@ -191,6 +201,28 @@ class Mechanics(VectorSlave):
         self.set_array("head_displacement.y", out["load_displacement"][1])
         self.set_array("max_von_mises", out["max_von_mises"])
         self.set_array("newton_iterations", float(iterations))
+
+    def _flush_outputs(self) -> None:
+        """Compute the on-demand outputs of the last step, if still pending."""
+        if self._pending is not None:
+            u, rho = self._pending
+            self._pending = None
+            self._set_outputs(u, int(self.real("newton_iterations")), rho=rho)
+
+    @guarded(default=lambda self, vrs: [float("nan")] * len(vrs))
+    def get_real(self, vrs) -> list[float]:
+        """Values for ``vrs``; computes the pending post-processing first if asked for."""
+        if self._pending is not None:
+            idx = np.asarray(vrs, dtype=np.int64)
+            if idx.size and np.any(self._lazy[idx[(idx >= 0) & (idx < self._lazy.size)]]):
+                self._flush_outputs()
+        return VectorSlave.get_real.__wrapped__(self, vrs)
+
+    @guarded()
+    def _get_fmu_state(self):
+        """The state, with every output of the last step computed."""
+        self._flush_outputs()
+        return VectorSlave._get_fmu_state.__wrapped__(self)
 
     def on_exit_initialization(self) -> None:
         """Build the solver from the parameters and solve for the initial inputs."""
@@ -207,8 +239,10 @@ class Mechanics(VectorSlave):
         sol = self._solve()
         if not sol.newton.converged:
             return False, f"mechanics Newton failed: {sol.newton.message}"
-        self._set_outputs(sol.u, sol.newton.iterations)
         self.u = np.array(sol.u, copy=True)
+        self.set_array("psi", self.solver.psi_nodal(self.u))
+        self.set_array("newton_iterations", float(sol.newton.iterations))
+        self._pending = (self.u.copy(), self.array("rho").copy())
         return True, ""
 
     def extra_state(self) -> dict:
@@ -231,6 +265,7 @@ class Mechanics(VectorSlave):
         """Restore the displacement and the factorization anchor; rebuild the solver if needed."""
         u = np.asarray(state["u"], dtype=float)
         self.u = u.copy() if u.size else None
+        self._pending = None  # a state holds every output computed
         if self.mode in ("step", "terminated"):
             self._ensure_solver()
             if self.u is not None and self.u.shape != (self.solver.n_dofs,):
