@@ -165,7 +165,9 @@ def growth_force(t: np.ndarray, cfg: LoadConfig) -> np.ndarray:
     if cfg.growth_step_ramp > 0.0:
         frac = np.clip(dt / cfg.growth_step_ramp, 0.0, 1.0)
     else:
-        frac = (dt > 0.0).astype(float)
+        # a jump acts just after its start time; grid times that miss an integer by
+        # round-off (k * 0.05 for k = 20) must not move the jump by one step
+        frac = (dt > 1e-9 * np.maximum(1.0, np.abs(starts))).astype(float)
     return f + cfg.growth_step * frac.sum(axis=-1)
 
 

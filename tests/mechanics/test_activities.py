@@ -151,3 +151,14 @@ def test_csv_direction_needs_components(tmp_path):
     p = write(tmp_path, "time,F\n0,100\n1,200\n")
     with pytest.raises(LoadCurveError, match="Fx and Fz"):
         load_at(0.2, LoadConfig(kind="csv", csv_file=str(p), csv_direction=True))
+
+
+def test_growth_jumps_do_not_move_with_round_off_of_the_time_grid():
+    from mechanics.activities import LoadConfig, growth_force
+
+    cfg = LoadConfig(kind="growth")
+    grid = np.arange(141) * 0.05  # 20 * 0.05 = 1.0000000000000002
+    f = growth_force(grid, cfg)
+    assert f[20] == 350.0 and f[21] == 600.0  # t = 1 is still the 350 N step
+    assert f[120] == 1600.0 and f[121] == 1850.0
+    np.testing.assert_array_equal(growth_force(np.array([1.0 - 1e-12, 1.0 + 1e-12]), cfg), 350.0)
