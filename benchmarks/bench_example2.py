@@ -20,8 +20,14 @@ time per step against the number of DOF.
 
 Usage::
 
-    python benchmarks/bench_example2.py --size medium --steps 3          # ~2 min
-    python benchmarks/bench_example2.py --size paper --steps 6 --scaling  # the README figures
+    python benchmarks/bench_example2.py --size coarse --steps 3           # ~2 min
+    python benchmarks/bench_example2.py --size paper --steps 2 \
+        --set coupling.max_iterations=100                                 # README figures
+    python benchmarks/bench_example2.py --size coarse --steps 1 --variants hf --no-fmu \
+        --no-mono --scaling --scaling-steps 2 --set coupling.max_iterations=100
+
+At paper size the scenario's ``max_iterations = 30`` is not enough in the second
+step (relative change 1e-4 after 30 IQN-ILS iterations), hence the override.
 
 The first step of a run includes the full-Newton start (no factorization to reuse
 yet); "per step" figures are the mean over all steps, and also over steps 2.. .
