@@ -111,7 +111,7 @@ class FactorCache:
         ``(u, context)`` of the current factorization, or None.
     """
 
-    def __init__(self, rate: float = 0.3, pivot_threshold: float = 1e-3, keep: int = 2) -> None:
+    def __init__(self, rate: float = 0.3, pivot_threshold: float = 1e-3, keep: int = 4) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
         if keep < 1:
