@@ -1,2 +1,5 @@
-"""The master algorithm: staggered coupling of mechanics and biology, the
-monolithic reference, scenarios, results and the command line."""
+"""The master algorithm and everything around it.
+
+Staggered coupling of mechanics and biology, the monolithic reference,
+scenarios, results, figures and the command line.
+"""
