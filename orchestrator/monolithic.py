@@ -263,7 +263,7 @@ def _solve(J: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
 
     SuperLU with MMD on J^T + J and diagonal pivots preferred (threshold 1e-3):
     the same answer as ``spsolve`` (COLAMD, partial pivoting) to round-off, about
-    2 times faster at 50k unknowns (benchmarks/bench_example2.py). A singular
+    2 times faster at 50k unknowns (tests/benchmarks/bench_example2.py). A singular
     factor gives NaNs (the caller reports a singular Jacobian).
     """
     try:

@@ -1,6 +1,6 @@
 """Benchmark: exchanging all coupling values through FMI against one mechanics doStep.
 
-Usage: python benchmarks/bench_fmu.py [--size paper|medium|coarse] [--variant hf|fp]
+Usage: python tests/benchmarks/bench_fmu.py [--size paper|medium|coarse] [--variant hf|fp]
                                       [--repeat 20] [--out DIR]
 
 Builds Mechanics.fmu for the femur mesh of the given size (gmsh generates it when it

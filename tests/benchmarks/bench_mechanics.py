@@ -12,7 +12,7 @@ plane stress, clamped left side, 2000 N on the right side in -y):
 
 and prints assembly time / factorization time (aim: <= 0.5).
 
-Run: ``python benchmarks/bench_mechanics.py [--nx 200 --ny 75]``.
+Run: ``python tests/benchmarks/bench_mechanics.py [--nx 200 --ny 75]``.
 """
 
 from __future__ import annotations

@@ -20,10 +20,10 @@ time per step against the number of DOF.
 
 Usage::
 
-    python benchmarks/bench_example2.py --size coarse --steps 3           # ~2 min
-    python benchmarks/bench_example2.py --size paper --steps 2 \
+    python tests/benchmarks/bench_example2.py --size coarse --steps 3           # ~2 min
+    python tests/benchmarks/bench_example2.py --size paper --steps 2 \
         --set coupling.max_iterations=100                                 # README figures
-    python benchmarks/bench_example2.py --size coarse --steps 1 --variants hf --no-fmu \
+    python tests/benchmarks/bench_example2.py --size coarse --steps 1 --variants hf --no-fmu \
         --no-mono --scaling --scaling-steps 2 --set coupling.max_iterations=100
 
 At paper size the scenario's ``max_iterations = 30`` is not enough in the second

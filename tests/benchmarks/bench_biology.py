@@ -1,6 +1,6 @@
 """Benchmark: one biology step for 10^6 nodes against one sparse direct solve of ~120k DOF.
 
-Usage: python benchmarks/bench_biology.py [--nodes 1000000] [--repeat 5]
+Usage: python tests/benchmarks/bench_biology.py [--nodes 1000000] [--repeat 5]
 
 Prints the median wall time of one macro step (H = 0.05, psi_neo spread over the
 range of the growth example, density 300..1900 kg/m^3) for each integrator, for a

@@ -6,7 +6,7 @@ stepwise head load, backward Euler biology with the default rate constant, t in
 iterations per step, mean monolithic Newton iterations and the largest density
 difference between the two.
 
-Usage: python benchmarks/bench_coupling.py [--mesh femur|rectangle] [--variant hf|fp]
+Usage: python tests/benchmarks/bench_coupling.py [--mesh femur|rectangle] [--variant hf|fp]
        [--t-end 0.2] [--dt 0.05] [--tol 1e-6] [--reuse 4] [--extrapolation 1] [--c 1e6]
 """
 
