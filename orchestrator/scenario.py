@@ -208,13 +208,37 @@ def load_scenario(
     else:
         data, origin = _read_source(source)
     data = _deep_copy(data)
+    paths = []
     for text in overrides:
         path, value = parse_override(text)
         apply_override(data, path, value)
+        paths.append(path)
+    _fit_output_times(data, paths)
     try:
         return scenario_from_mapping(data)
     except ConfigError as exc:
         raise ConfigError(f"scenario {origin}: {exc}") from exc
+
+
+def _fit_output_times(data: dict[str, Any], paths: list[list[str]]) -> None:
+    """Drop the file's output times that an overridden time span no longer contains.
+
+    ``--set time.t_end=1`` on a scenario whose file lists output times up to 7 shortens
+    the run; the output times beyond it go with it. Output times given on the command
+    line are kept as given (and checked).
+    """
+    touched = {p[1] for p in paths if len(p) == 2 and p[0] == "time"}
+    time = data.get("time")
+    if not touched & {"t_start", "t_end"} or "output_times" in touched:
+        return
+    if not isinstance(time, dict) or not isinstance(time.get("output_times"), list):
+        return
+    t0, t1 = time.get("t_start", 0.0), time.get("t_end")
+    if not all(isinstance(x, int | float) for x in (t0, t1)):
+        return
+    time["output_times"] = [
+        t for t in time["output_times"] if isinstance(t, int | float) and t0 <= t <= t1
+    ]
 
 
 def _deep_copy(data: Any) -> Any:

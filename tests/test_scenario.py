@@ -68,3 +68,10 @@ def test_round_trip_through_toml(tmp_path):
     p = tmp_path / "s.toml"
     p.write_text(text)
     assert load_scenario(p) == sc
+
+
+def test_shortened_run_keeps_only_the_output_times_it_contains():
+    sc = load_scenario("example2", ["time.t_end=1.0"])
+    assert sc.time.t_end == 1.0 and sc.time.output_times == (1.0,)
+    with pytest.raises(ConfigError, match="outside the run"):
+        load_scenario("example2", ["time.t_end=1.0", "time.output_times=[2.0]"])
