@@ -67,6 +67,7 @@ MODES = ("loose", "iterative")
 ON_MAX = ("error", "warn")
 ACCELERATIONS = ("none", "constant", "aitken", "iqn_ils")
 REFERENCES = ("none", "monolithic")
+INITIAL_JACOBIANS = ("none", "local")
 
 
 class CouplingConfigError(ValueError):
@@ -190,6 +191,17 @@ class CouplingConfig:
     reference
         ``"none"`` or ``"monolithic"`` (record the difference to a monolithic
         reference every step).
+    initial_jacobian
+        ``"none"`` or ``"local"`` (Gauss-Seidel, mechanics first, iterative):
+        precondition the fixed point ``rho <- G(rho) = B(M(rho))`` with the
+        local diagonal Jacobian ``D = drho/dpsi * (-n psi / rho)`` (load
+        control: ``psi ~ rho^-n`` at a node; ``drho/dpsi`` exact from the
+        biology participant's ``jacobian_hint()``, zero at active bounds) and
+        accelerate the map ``rho <- rho + (G(rho) - rho) / (1 - D)`` (a Newton
+        step with ``J0 = D - I``); ``D`` is taken at the first iteration of
+        each step and kept for the step; the first update is the full step
+        (``omega`` unused). A biology without ``jacobian_hint`` (FMU) falls
+        back to ``D = 0``. Same fixed point, so the same converged solution.
     """
 
     scheme: str = "gauss_seidel"
@@ -209,8 +221,10 @@ class CouplingConfig:
     divergence_factor: float = 1e3
     divergence_window: int = 10
     reference: str = "none"
+    initial_jacobian: str = "none"
 
     def __post_init__(self) -> None:
+        _choice("coupling initial_jacobian", self.initial_jacobian, INITIAL_JACOBIANS)
         _choice("coupling scheme", self.scheme, SCHEMES)
         _choice("coupling order", self.order, ORDERS)
         _choice("coupling mode", self.mode, MODES)
@@ -414,9 +428,15 @@ class _Master:
                 f"psi has shape {self.psi.shape} but rho has shape {self.rho.shape}"
             )
         self.extra: dict[str, np.ndarray] = {}
+        self.local_jac = (
+            cfg.initial_jacobian == "local"
+            and cfg.mode == "iterative"
+            and cfg.scheme == "gauss_seidel"
+            and cfg.order == "mechanics_first"
+        )
         self.acc = make_acceleration(
             cfg.acceleration if cfg.mode == "iterative" else "none",
-            omega=cfg.omega,
+            omega=1.0 if self.local_jac else cfg.omega,
             reuse=cfg.reuse,
             filter_eps=cfg.filter_eps,
         )
@@ -432,6 +452,21 @@ class _Master:
         self.monitor = ConvergenceMonitor(cfg.measures, cfg.combine)
         self._x_prev: np.ndarray | None = None
         self._h_prev = 0.0
+        self._rlo, self._rhi = rlo, rhi
+
+    def _local_gain(self, rho_in: np.ndarray, psi: np.ndarray) -> np.ndarray | None:
+        """``1 / (1 - D)`` of the local diagonal Jacobian (None: no hint)."""
+        hint_fn = getattr(self.bio, "jacobian_hint", None)
+        hint = hint_fn() if callable(hint_fn) else None
+        if not hint:
+            return None
+        d = np.asarray(hint["drho_dpsi"], dtype=float)
+        n_exp = float(hint.get("n", 2.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            D = d * (-n_exp * psi / rho_in)
+        active = (rho_in <= self._rlo) | (rho_in >= self._rhi) | ~np.isfinite(D)
+        D = np.where(active, 0.0, np.minimum(D, 0.5))
+        return 1.0 / (1.0 - D)
 
     # one pass of the participants ---------------------------------------------------------
     def _mech(self, timer: _Timer, t: float, H: float, rho: np.ndarray) -> np.ndarray:
@@ -486,6 +521,7 @@ class _Master:
         status = "loose"
         r1 = None
         n = self.n
+        gain = None
         for k in range(1, max_it + 1):
             if k > 1:
                 timer.call(mech, mech.restore_state, saved[0])
@@ -537,6 +573,13 @@ class _Master:
             if k == max_it:
                 status = "max_iterations"
                 break
+            if self.local_jac:
+                if k == 1:
+                    gain = self._local_gain(x, psi)
+                    if hasattr(self.acc, "_omega0"):  # no hint: the configured relaxation
+                        self.acc._omega0 = 1.0 if gain is not None else cfg.omega
+                if gain is not None:
+                    x_out = x + gain * (x_out - x)
             x = self.acc.update(x, x_out)
             omegas.append(self.acc.omega)
         self.acc.end_step(status == "converged")

@@ -218,6 +218,7 @@ class BiologyParticipant:
         self.rho = self.rho_k.copy()  # output
         self.n = self.rho.size
         self.psi = np.zeros(self.n)
+        self._drho_dpsi: np.ndarray | None = None
         lo = float(getattr(params, "rho_min", 0.0))
         hi = float(getattr(params, "rho_max", np.inf))
         self.bounds = {"rho": (lo, hi)}
@@ -235,15 +236,33 @@ class BiologyParticipant:
             raise StepDiscarded(f"{self.name}: local update failed at t={t + H:g}")
         self.rho = rho
         self.rho_k = rho.copy()
+        d = getattr(res, "drho_dpsi", None)
+        self._drho_dpsi = None if d is None else np.array(d, dtype=float)
 
     def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
         return {"rho": self.rho.copy()}
+
+    def jacobian_hint(self) -> dict[str, Any] | None:
+        """Local derivative of the last step, for the master's local Jacobian.
+
+        Returns
+        -------
+        dict or None
+            ``{"drho_dpsi": (N,), "n": float}``: the exact diagonal derivative
+            ``d rho / d psi`` of the last :meth:`do_step` (zero at active
+            bounds) and the density exponent ``n`` of the parameters; None if
+            the integrator gives no derivative or no step was taken.
+        """
+        if self._drho_dpsi is None:
+            return None
+        return {"drho_dpsi": self._drho_dpsi.copy(), "n": float(getattr(self.params, "n", 2.0))}
 
     def save_state(self) -> Any:  # noqa: D102
         return (self.rho_k.copy(), self.rho.copy(), self.psi.copy())
 
     def restore_state(self, state: Any) -> None:  # noqa: D102
         self.rho_k, self.rho, self.psi = (a.copy() for a in state)
+        self._drho_dpsi = None
 
     def terminate(self) -> None:  # noqa: D102
         pass
