@@ -17,7 +17,11 @@ acceleration turns ``(x_k, x~_k)`` into the next input ``x_{k+1}``:
   last ``reuse`` macro steps; linearly dependent columns are dropped by a QR
   filter (a column is dropped when its part orthogonal to the newer columns is
   below ``filter_eps`` times its norm). The first iteration of a step uses
-  constant relaxation unless reused columns exist.
+  constant relaxation unless reused columns exist. With an initial diagonal
+  Jacobian ``J0`` of the residual (``gain = -J0^-1``, set by the master) the
+  update is the multi-secant one with that initial guess,
+  ``x_{k+1} = x_k + gain (r_k + V alpha) + (W - V) alpha`` (``gain = 1`` is
+  plain IQN-ILS), and the first iteration is ``x_k + gain r_k``.
 
 Every acceleration clips its result to the bounds given by the master (density
 in ``[rho_min, rho_max]``, strain energy ``>= 0``), so a quasi-Newton step never
@@ -161,6 +165,9 @@ class IQNILS(Acceleration):
         self.n_columns = 0
         #: number of columns dropped by the filter in the last update
         self.n_filtered = 0
+        #: entry-wise ``-J0^-1`` of an initial diagonal Jacobian ``J0`` of the
+        #: residual (None: ``J0 = -I``, plain IQN-ILS); set by the master
+        self.gain: np.ndarray | None = None
 
     def start_step(self) -> None:  # noqa: D102
         super().start_step()
@@ -192,10 +199,14 @@ class IQNILS(Acceleration):
         self._r_prev = r
         self._xt_prev = xt
         V, W = self._columns()
+        g = self.gain
         if not V:
-            self.omega = self._omega0
             self.n_columns = 0
             self.n_filtered = 0
+            if g is not None:
+                self.omega = float("nan")
+                return x_in + g * (x_out - x_in)
+            self.omega = self._omega0
             return x_in + self._omega0 * (x_out - x_in)
         alpha, keep = _filtered_least_squares(np.column_stack(V), -r, self.filter_eps)
         self.n_columns = int(keep.size)
@@ -208,6 +219,11 @@ class IQNILS(Acceleration):
             del self._W[j]
         Wm = np.column_stack([W[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
         self.omega = float("nan")
+        if g is not None:
+            # multi-secant inverse Jacobian with initial guess J0^-1:
+            # dx = -J0^-1 (r + V alpha) + (W - V) alpha
+            Vm = np.column_stack([V[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
+            return (x_in / s + g * (r + Vm @ alpha) + (Wm - Vm) @ alpha) * s
         return (xt + Wm @ alpha) * s
 
 

@@ -196,12 +196,14 @@ class CouplingConfig:
         precondition the fixed point ``rho <- G(rho) = B(M(rho))`` with the
         local diagonal Jacobian ``D = drho/dpsi * (-n psi / rho)`` (load
         control: ``psi ~ rho^-n`` at a node; ``drho/dpsi`` exact from the
-        biology participant's ``jacobian_hint()``, zero at active bounds) and
-        accelerate the map ``rho <- rho + (G(rho) - rho) / (1 - D)`` (a Newton
-        step with ``J0 = D - I``); ``D`` is taken at the first iteration of
-        each step and kept for the step; the first update is the full step
-        (``omega`` unused). A biology without ``jacobian_hint`` (FMU) falls
-        back to ``D = 0``. Same fixed point, so the same converged solution.
+        biology participant's ``jacobian_hint()``, zero at active bounds,
+        recomputed every iteration). IQN-ILS uses ``J0 = D - I`` as the initial
+        Jacobian of the residual ``G(rho) - rho``: the first update of a step
+        is the local Newton step ``rho + (G(rho) - rho) / (1 - D)`` (``omega``
+        unused) and the multi-secant updates correct it; the relaxations are
+        applied to the map ``rho <- rho + (G(rho) - rho) / (1 - D)``. A biology
+        without ``jacobian_hint`` (FMU) falls back to ``D = 0`` (the plain
+        method). Same fixed point, so the same converged solution.
     """
 
     scheme: str = "gauss_seidel"
@@ -436,7 +438,7 @@ class _Master:
         )
         self.acc = make_acceleration(
             cfg.acceleration if cfg.mode == "iterative" else "none",
-            omega=1.0 if self.local_jac else cfg.omega,
+            omega=cfg.omega,
             reuse=cfg.reuse,
             filter_eps=cfg.filter_eps,
         )
@@ -521,7 +523,6 @@ class _Master:
         status = "loose"
         r1 = None
         n = self.n
-        gain = None
         for k in range(1, max_it + 1):
             if k > 1:
                 timer.call(mech, mech.restore_state, saved[0])
@@ -574,11 +575,10 @@ class _Master:
                 status = "max_iterations"
                 break
             if self.local_jac:
-                if k == 1:
-                    gain = self._local_gain(x, psi)
-                    if hasattr(self.acc, "_omega0"):  # no hint: the configured relaxation
-                        self.acc._omega0 = 1.0 if gain is not None else cfg.omega
-                if gain is not None:
+                gain = self._local_gain(x, psi)
+                if hasattr(self.acc, "gain"):  # quasi-Newton: initial inverse Jacobian
+                    self.acc.gain = gain
+                elif gain is not None:  # relaxation: on the preconditioned map
                     x_out = x + gain * (x_out - x)
             x = self.acc.update(x, x_out)
             omegas.append(self.acc.omega)
