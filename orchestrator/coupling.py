@@ -197,11 +197,13 @@ class CouplingConfig:
         local diagonal Jacobian ``D = drho/dpsi * (-n psi / rho)`` (load
         control: ``psi ~ rho^-n`` at a node; ``drho/dpsi`` exact from the
         biology participant's ``jacobian_hint()``, zero at active bounds,
-        recomputed every iteration). IQN-ILS uses ``J0 = D - I`` as the initial
-        Jacobian of the residual ``G(rho) - rho``: the first update of a step
-        is the local Newton step ``rho + (G(rho) - rho) / (1 - D)`` (``omega``
-        unused) and the multi-secant updates correct it; the relaxations are
-        applied to the map ``rho <- rho + (G(rho) - rho) / (1 - D)``. A biology
+        recomputed every iteration). IQN-ILS uses ``J0 = -max(1 - D, 1/omega)``
+        (diagonal) as the initial Jacobian of the residual ``G(rho) - rho``:
+        the first update of a step is the damped local Newton step
+        ``rho + g (G(rho) - rho)``, ``g = min(1 / (1 - D), omega)`` (``omega``
+        caps it where the local model says little, as the plain first step),
+        and the multi-secant updates correct it; the relaxations are applied
+        to the map ``rho <- rho + g (G(rho) - rho)``. A biology
         without ``jacobian_hint`` (FMU) falls back to ``D = 0`` (the plain
         method). Same fixed point, so the same converged solution.
     """
@@ -457,7 +459,7 @@ class _Master:
         self._rlo, self._rhi = rlo, rhi
 
     def _local_gain(self, rho_in: np.ndarray, psi: np.ndarray) -> np.ndarray | None:
-        """``1 / (1 - D)`` of the local diagonal Jacobian (None: no hint)."""
+        """``min(1 / (1 - D), omega)`` of the local diagonal Jacobian (None: no hint)."""
         hint_fn = getattr(self.bio, "jacobian_hint", None)
         hint = hint_fn() if callable(hint_fn) else None
         if not hint:
@@ -468,7 +470,7 @@ class _Master:
             D = d * (-n_exp * psi / rho_in)
         active = (rho_in <= self._rlo) | (rho_in >= self._rhi) | ~np.isfinite(D)
         D = np.where(active, 0.0, np.minimum(D, 0.5))
-        return 1.0 / (1.0 - D)
+        return np.minimum(1.0 / (1.0 - D), self.cfg.omega)
 
     # one pass of the participants ---------------------------------------------------------
     def _mech(self, timer: _Timer, t: float, H: float, rho: np.ndarray) -> np.ndarray:
