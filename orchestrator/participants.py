@@ -504,7 +504,7 @@ def biology_fmu(
     p = dict(parameters or {})
     lo = float(p.get("rho_min", _start_value(md, "rho_min", 0.0)))
     hi = float(p.get("rho_max", _start_value(md, "rho_max", np.inf)))
-    return FMUParticipant(
+    return BiologyFMUParticipant(
         path,
         inputs={"psi": "psi"},
         outputs={"rho": "rho"},
@@ -512,3 +512,78 @@ def biology_fmu(
         bounds={"rho": (lo, hi)},
         name=name,
     )
+
+
+_BIOLOGY_INTEGRATORS = {0: "backward_euler", 1: "trapezoidal"}
+
+
+class BiologyFMUParticipant(FMUParticipant):
+    """The Biology FMU, with the local derivative hint of :class:`BiologyParticipant`.
+
+    The FMU's update is :func:`biology.step` with the parameters it carries (tested
+    equal to 1e-12), so the master computes the exact diagonal ``d rho / d psi`` of
+    the FMU's last step from those parameters, the density at the start of the step
+    and the psi it was given (pure numerics, a few ms), for
+    ``initial_jacobian = "local"``. Without readable parameters the hint is None
+    and the master falls back to plain IQN-ILS.
+    """
+
+    def __init__(self, path: str, **kwargs: Any) -> None:
+        super().__init__(path, **kwargs)
+        self._params = self._read_params(kwargs.get("parameters") or {})
+        self._psi: np.ndarray | None = None
+        self._last: tuple[np.ndarray, np.ndarray, float] | None = None
+
+    def _read_params(self, overrides: Mapping[str, Any]) -> Any:
+        import biology
+
+        values: dict[str, Any] = {}
+        for name in ("c", "n", "m", "rho_ref", "psi_ref", "rho_min", "rho_max", "tol"):
+            v = overrides.get(name, _start_value(self.md, name, np.nan))
+            if not np.isfinite(v):
+                return None
+            values[name] = float(v)
+        for name in ("substeps", "max_iter"):
+            v = overrides.get(name, _start_value(self.md, name, np.nan))
+            if not np.isfinite(v):
+                return None
+            values[name] = int(v)
+        code = int(overrides.get("integrator", _start_value(self.md, "integrator", 0)))
+        if code not in _BIOLOGY_INTEGRATORS:
+            return None
+        values["integrator"] = _BIOLOGY_INTEGRATORS[code]
+        try:
+            return biology.BiologyParams(**values)
+        except (TypeError, ValueError):
+            return None
+
+    def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        super().set_inputs(values)
+        if "psi" in values:
+            self._psi = np.array(values["psi"], dtype=float)
+
+    def do_step(self, t: float, H: float) -> None:  # noqa: D102
+        rho_k = self.get_outputs()["rho"] if self._params is not None else None
+        self._last = None
+        super().do_step(t, H)
+        if rho_k is not None and self._psi is not None:
+            self._last = (rho_k, self._psi.copy(), float(H))
+
+    def jacobian_hint(self) -> dict[str, Any] | None:
+        """Exact ``d rho / d psi`` of the last step and ``n`` (see the class docstring)."""
+        if self._params is None or self._last is None:
+            return None
+        import biology
+
+        rho_k, psi, H = self._last
+        try:
+            st = biology.step(rho_k, psi, H, self._params)
+        except ValueError:
+            return None
+        if st.drho_dpsi is None:
+            return None
+        return {"drho_dpsi": np.asarray(st.drho_dpsi, dtype=float), "n": self._params.n}
+
+    def restore_state(self, state: Any) -> None:  # noqa: D102
+        super().restore_state(state)
+        self._last = None

@@ -113,3 +113,24 @@ def test_standalone_fmpy_script_matches_orchestrator_loose_gauss_seidel(model, t
     np.testing.assert_allclose(
         got["psi"], res.final["psi"], rtol=0, atol=1e-9 * np.max(res.final["psi"])
     )
+
+
+def test_local_jacobian_through_fmus_equals_in_process(model):
+    """The Biology FMU participant gives the same local-Jacobian hint as in process."""
+    solver, paths = model
+    cfg = tight(1e-10, acceleration="iqn_ils", initial_jacobian="local")
+    B = biology_fmu(str(paths["Biology"]))
+    try:
+        assert B.jacobian_hint() is None  # no step taken yet
+    finally:
+        B.terminate()
+    from mechanics.solver import MechanicsSolver
+
+    rf = fmu_run(paths, cfg, TIME)
+    # fresh solvers: a solver's kept factorizations (from earlier tests) steer its iterates
+    ri = run(MechanicsSolver(solver.tmesh, solver.config), cfg, warm_start="state")
+    plain_cfg = tight(1e-10, acceleration="iqn_ils")
+    plain = run(MechanicsSolver(solver.tmesh, solver.config), plain_cfg, warm_start="state")
+    assert rf.iterations.tolist() == ri.iterations.tolist()
+    assert rf.iterations.sum() != plain.iterations.sum()  # the hint was used via FMI
+    np.testing.assert_allclose(rf.final["rho"], ri.final["rho"], rtol=0, atol=1e-9 * 800)
