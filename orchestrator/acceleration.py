@@ -32,6 +32,8 @@ different magnitudes weigh alike.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import numpy as np
 
 
@@ -67,6 +69,18 @@ class Acceleration:
 
     def end_step(self, converged: bool = True) -> None:
         """End of a macro step (quasi-Newton keeps columns for reuse)."""
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """What this acceleration carries from one macro step to the next.
+
+        Flat dict of arrays (``np.savez``-ready), taken between steps; restoring
+        it with :meth:`set_state` in a fresh object continues exactly as this one
+        would. Empty for the memoryless ones.
+        """
+        return {}
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore what :meth:`get_state` returned (between steps)."""
 
     def _clip(self, x: np.ndarray) -> np.ndarray:
         if self.lower is not None or self.upper is not None:
@@ -131,6 +145,16 @@ class AitkenRelaxation(Acceleration):
         self._r_prev = rs
         return x_in + self.omega * r
 
+    def get_state(self) -> dict[str, np.ndarray]:  # noqa: D102
+        return {"aitken.omega": np.array(self.omega, dtype=float)}
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        if "aitken.omega" in state:
+            w = float(np.asarray(state["aitken.omega"]))
+            if not np.isfinite(w):
+                raise ValueError(f"master state aitken.omega={w!r} is not finite")
+            self.omega = w
+
 
 class IQNILS(Acceleration):
     """Interface quasi-Newton, inverse least squares (IQN-ILS).
@@ -180,6 +204,32 @@ class IQNILS(Acceleration):
             self._old.insert(0, (self._V, self._W))
             del self._old[self.reuse :]
         self._V, self._W = [], []
+
+    def get_state(self) -> dict[str, np.ndarray]:  # noqa: D102
+        out: dict[str, np.ndarray] = {"iqn.n_old": np.array(len(self._old), dtype=np.int64)}
+        for i, (Vo, Wo) in enumerate(self._old):
+            out[f"iqn.old{i}.V"] = np.column_stack(Vo) if Vo else np.zeros((0, 0))
+            out[f"iqn.old{i}.W"] = np.column_stack(Wo) if Wo else np.zeros((0, 0))
+        return out
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:  # noqa: D102
+        n_old = int(np.asarray(state.get("iqn.n_old", 0)))
+        old = []
+        for i in range(n_old):
+            try:
+                V = np.asarray(state[f"iqn.old{i}.V"], dtype=float)
+                W = np.asarray(state[f"iqn.old{i}.W"], dtype=float)
+            except KeyError as exc:
+                raise ValueError(f"master state lacks IQN-ILS columns {exc.args[0]!r}") from None
+            if V.shape != W.shape or V.ndim != 2:
+                raise ValueError(f"master state iqn.old{i}: V {V.shape} and W {W.shape} differ")
+            old.append(
+                (
+                    [V[:, j].copy() for j in range(V.shape[1])],
+                    [W[:, j].copy() for j in range(W.shape[1])],
+                )
+            )
+        self._old = old[: self.reuse] if self.reuse > 0 else []
 
     def _columns(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
         V = list(self._V)

@@ -312,6 +312,11 @@ class StepRecord:
         Difference to the monolithic reference at ``t + H``: ``rho``
         (max |drho| / rho_ref), ``psi`` (max |dpsi| / max |psi_m|), ``u``
         (max |du| / max |u_m|).
+    master_state
+        What the master carries into the next step (IQN-ILS columns kept for
+        reuse, the Aitken factor, the extrapolation history): flat dict of
+        arrays, ``np.savez``-ready. Pass it as ``run_coupled(master_state=...)``
+        to continue from this step exactly (see :meth:`_Master.get_state`).
     """
 
     t: float
@@ -325,6 +330,7 @@ class StepRecord:
     retries: int = 0
     discards: list[str] = field(default_factory=list)
     reference_diff: dict[str, float] = field(default_factory=dict)
+    master_state: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
 
 
 @dataclass(kw_only=True)
@@ -457,6 +463,29 @@ class _Master:
         self._x_prev: np.ndarray | None = None
         self._h_prev = 0.0
         self._rlo, self._rhi = rlo, rhi
+
+    def get_state(self) -> dict[str, np.ndarray]:
+        """What this master carries from one step to the next (between steps).
+
+        The acceleration's memory (IQN-ILS columns of past steps with ``reuse > 0``,
+        the Aitken factor) and the extrapolation history. With the participants'
+        states and ``rho``/``psi``, a run restarted from it repeats the
+        uninterrupted one exactly.
+        """
+        d = dict(self.acc.get_state())
+        d["master.h_prev"] = np.array(self._h_prev, dtype=float)
+        d["master.x_prev"] = np.zeros(0) if self._x_prev is None else self._x_prev.copy()
+        return d
+
+    def set_state(self, state: Mapping[str, np.ndarray]) -> None:
+        """Restore :meth:`get_state` (before the first step of a continued run)."""
+        try:
+            self.acc.set_state(state)
+        except ValueError as exc:
+            raise CouplingConfigError(str(exc)) from None
+        self._h_prev = float(np.asarray(state.get("master.h_prev", 0.0)))
+        xp = np.asarray(state.get("master.x_prev", np.zeros(0)), dtype=float)
+        self._x_prev = xp.copy() if xp.size else None
 
     def _local_gain(self, rho_in: np.ndarray, psi: np.ndarray) -> np.ndarray | None:
         """``min(1 / (1 - D), omega)`` of the local diagonal Jacobian (None: no hint)."""
@@ -625,6 +654,7 @@ def run_coupled(
     reference: Any = None,
     rho_ref: float = 800.0,
     progress: Callable[[StepRecord], None] | None = None,
+    master_state: Mapping[str, np.ndarray] | None = None,
 ) -> CouplingResult:
     """Run the coupled simulation from ``time.t_start`` to ``time.t_end``.
 
@@ -651,6 +681,10 @@ def run_coupled(
         Density scale of the recorded reference difference.
     progress
         Called with each accepted :class:`StepRecord`.
+    master_state
+        ``StepRecord.master_state`` of the step this run continues from (a
+        resumed run): restores the master's memory of past steps, so the
+        continued run repeats the uninterrupted one exactly.
 
     Returns
     -------
@@ -670,6 +704,8 @@ def run_coupled(
         psi0 = np.asarray(mechanics.get_outputs()["psi"], dtype=float)
     master = _Master(mechanics, biology, coupling, rho0, np.asarray(psi0, dtype=float))
     master.extra = {k: np.asarray(v) for k, v in mechanics.get_outputs().items() if k != "psi"}
+    if master_state:
+        master.set_state(master_state)
     res = CouplingResult(coupling=coupling, time=time)
     zw = dict(zone_weights or {})
     grid = time.grid()
@@ -721,6 +757,7 @@ def run_coupled(
                     raise
             rec.retries = retries
             rec.discards = discards
+            rec.master_state = master.get_state()
             rec.time_in = dict(timer.acc)
             if rec.status == "max_iterations":
                 msg = (
