@@ -52,14 +52,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue the interrupted run in DIR from its last saved step",
     )
     parser.add_argument("--no-figures", action="store_true", help="do not draw the figures")
+    parser.add_argument(
+        "--jobs",
+        "-j",
+        type=int,
+        default=None,
+        metavar="N",
+        help="worker processes running the femurs (example 1: femur x activity) at the same "
+        "time (default: one per core, at most one per femur/unit; 1: one after the other in "
+        "this process)",
+    )
 
 
 class _Bar:
-    """tqdm progress bar: femur, time, coupling iterations and residual of the last step."""
+    """tqdm progress bar: femur, time, coupling iterations and residual of the last step.
+
+    When several units run at the same time (``--jobs``), the bar shows the last step of
+    each unit still running, e.g. ``hf t=0.350 7/20 it=5 res=1.2e-07 | fp t=0.300 6/20 ...``.
+    """
 
     def __init__(self, quiet: bool) -> None:
         self.quiet = quiet
         self.bar = None
+        self.running: dict[str, object] = {}  # unit -> its last event (units not finished)
 
     def __call__(self, ev) -> None:
         if self.quiet:
@@ -74,16 +89,33 @@ class _Bar:
                 file=sys.stderr,
                 dynamic_ncols=True,
             )
-        post = {"femur": ev.unit, "t": f"{ev.t:.3f}", "step": f"{ev.step}/{ev.n_steps}"}
-        if not math.isnan(ev.residual):
-            post["it"] = ev.iterations
-            post["res"] = f"{ev.residual:.1e}"
-        self.bar.set_postfix(post, refresh=False)
+        self.running[ev.unit] = ev
+        shown = dict(self.running)
+        for u, e in list(self.running.items()):
+            if e.step >= e.n_steps:
+                del self.running[u]  # finished: shown once more, then dropped
+        if len(shown) > 1:
+            self.bar.set_postfix_str(" | ".join(_short(e) for e in shown.values()), refresh=False)
+        else:
+            post = {"femur": ev.unit, "t": f"{ev.t:.3f}", "step": f"{ev.step}/{ev.n_steps}"}
+            if not math.isnan(ev.residual):
+                post["it"] = ev.iterations
+                post["res"] = f"{ev.residual:.1e}"
+            self.bar.set_postfix(post, refresh=False)
         self.bar.update(ev.done_before - self.bar.n)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
+            self.bar = None
+
+
+def _short(ev) -> str:
+    """One unit's last step for the bar: ``hf t=0.350 7/20 it=5 res=1.2e-07``."""
+    s = f"{ev.unit} t={ev.t:.3f} {ev.step}/{ev.n_steps}"
+    if not math.isnan(ev.residual):
+        s += f" it={ev.iterations} res={ev.residual:.1e}"
+    return s
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,6 +125,7 @@ def run(args: argparse.Namespace) -> int:
     from orchestrator.study import StudyError, load_run_scenario, resume_study, run_study
 
     bar = _Bar(args.quiet)
+    out = None
     try:
         if args.resume is not None:
             if args.scenario is not None or args.overrides or args.in_process:
@@ -101,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                     "--set or --in-process with it"
                 )
             out = Path(args.resume)
-            summary = resume_study(out, progress=bar)
+            summary = resume_study(out, progress=bar, jobs=args.jobs)
             scenario = load_run_scenario(out)
         else:
             from orchestrator.scenario import load_scenario
@@ -111,9 +144,16 @@ def run(args: argparse.Namespace) -> int:
             except (ConfigError, ValueError) as exc:
                 raise CLIError(str(exc)) from exc
             out = Path(args.out) if args.out else Path("results") / scenario.name
-            summary = run_study(scenario, out, in_process=args.in_process, progress=bar)
+            summary = run_study(
+                scenario, out, in_process=args.in_process, progress=bar, jobs=args.jobs
+            )
     except StudyError as exc:
         raise CLIError(str(exc)) from exc
+    except KeyboardInterrupt:
+        bar.close()
+        where = f"; every finished step is kept, continue with: bone-cosim run --resume {out}"
+        print(f"bone-cosim run: interrupted{where if out is not None else ''}", file=sys.stderr)
+        return 130
     finally:
         bar.close()
     if scenario.output.figures and not args.no_figures:

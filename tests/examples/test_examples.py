@@ -35,7 +35,8 @@ def _run(args: list[str]) -> None:
 @pytest.fixture(scope="module")
 def example2(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("ex2") / "run"
-    _run(["example2", "--out", str(out), *SHORT_GROWTH])  # through the FMUs
+    # through the FMUs, HF and FP in two worker processes
+    _run(["example2", "--out", str(out), *SHORT_GROWTH, "--jobs", "2"])
     return out
 
 
@@ -219,6 +220,81 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
     assert len(read_csv(out / "coupling.csv")) == 2  # no step lost, none repeated
+
+
+def _children(pid: int) -> dict[int, str]:
+    """Processes whose parent is ``pid`` (from /proc): pid -> command line."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+                cmdline = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                out[int(d.name)] = cmdline
+    return out
+
+
+def _running(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+
+
+def test_killed_parallel_run_resumes_to_the_same_result(example2, tmp_path):
+    """Kill a ``--jobs 2`` run (SIGKILL to the parent) midway: the workers end, and
+    ``--resume --jobs 2`` gives the uninterrupted run's zones.csv, for both femurs."""
+    import shutil
+
+    out = tmp_path / "killed"
+    for v in ("hf", "fp"):  # the same FMU files as the uninterrupted run
+        shutil.copytree(example2 / "fmus" / v, out / "fmus" / v)
+    cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
+    cmd += [*SHORT_GROWTH, "--jobs", "2", "-q", "--no-figures"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 600
+    children: dict[int, str] = {}
+    try:
+        while time.monotonic() < deadline:
+            children |= _children(proc.pid)
+            coupling = out / "coupling.csv"
+            if coupling.is_file() and len(read_csv(coupling)) >= 1:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
+            time.sleep(0.1)
+        children |= _children(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = read_csv(out / "coupling.csv")
+    assert 1 <= len(done) < 4, "the run must be killed midway"
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
+    # the workers (and multiprocessing's resource tracker) notice that the parent is gone
+    workers = [p for p, c in children.items() if "spawn_main" in c]
+    assert len(workers) == 2, children
+    end = time.monotonic() + 30
+    while time.monotonic() < end and any(_running(p) for p in children):
+        time.sleep(0.2)
+    assert not any(_running(p) for p in children), "processes outlived their parent"
+    _run(["--resume", str(out), "--no-figures", "--jobs", "2"])
+    a, b = read_csv(out / "zones.csv"), read_csv(example2 / "zones.csv")
+    assert [(r["femur"], r["step"], r["zone"]) for r in a] == [
+        (r["femur"], r["step"], r["zone"]) for r in b
+    ]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
+            assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12), (ra, k)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "complete"
+    coupling = read_csv(out / "coupling.csv")  # no step lost, none repeated
+    assert sorted((r["femur"], r["step"]) for r in coupling) == [
+        (v, k) for v in ("fp", "hf") for k in (1, 2)
+    ]
 
 
 @pytest.mark.slow

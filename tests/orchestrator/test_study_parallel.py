@@ -1,0 +1,150 @@
+"""Parallel units (``jobs``): same results as the sequential run, nothing lost on failure.
+
+In process (the FMU path with ``--jobs 2`` is covered by ``tests/examples``), coarse
+meshes, example 2 shortened to t in [0, 0.1] (two steps per femur).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from orchestrator.cli import main
+from orchestrator.results import read_csv
+from orchestrator.scenario import load_scenario
+from orchestrator.study import InjectedFailure, StudyError, resume_study, run_study
+
+SHORT = ["time.t_end=0.1", "time.output_times=[0.05, 0.1]"]
+VALUES = ("t", "load_N", "rho", "psi", "stimulus", "von_mises", "strain")
+#: A resumed run restarts the master's memory of past steps (not in the checkpoint), so it
+#: agrees with the uninterrupted run to the coupling tolerance (as in tests/examples).
+RESUMED = 1e-9
+
+
+def _scenario():
+    return load_scenario("example2", SHORT)
+
+
+@pytest.fixture(scope="module")
+def sequential(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("seq") / "run"
+    run_study(_scenario(), out, in_process=True, jobs=1)
+    return out
+
+
+@pytest.fixture(scope="module")
+def parallel(tmp_path_factory) -> tuple[Path, list]:
+    out = tmp_path_factory.mktemp("par") / "run"
+    events: list = []
+    run_study(_scenario(), out, in_process=True, jobs=2, progress=events.append)
+    return out, events
+
+
+def _zones(out: Path) -> dict[tuple, dict]:
+    return {(r["femur"], r["step"], r["zone"]): r for r in read_csv(out / "zones.csv")}
+
+
+def _assert_same_rows(got: dict, ref: dict, rel: float) -> None:
+    for key, r in got.items():
+        for k in VALUES:
+            assert r[k] == pytest.approx(ref[key][k], rel=rel, abs=1e-300), (key, k)
+
+
+def _summary(out: Path) -> dict:
+    s = json.loads((out / "summary.json").read_text())
+    s.pop("run_time_s")
+    return s
+
+
+def test_two_jobs_give_the_sequential_result(sequential, parallel):
+    out, events = parallel
+    ref, got = _zones(sequential), _zones(out)
+    assert list(got) == list(ref)  # same rows, same order (by femur, then step)
+    _assert_same_rows(got, ref, rel=1e-12)
+    assert _summary(out) == _summary(sequential)
+    a, b = read_csv(out / "coupling.csv"), read_csv(sequential / "coupling.csv")
+    assert [(r["femur"], r["step"], r["iterations"]) for r in a] == [
+        (r["femur"], r["step"], r["iterations"]) for r in b
+    ]
+    # one progress event per step of each femur, the global count in order
+    assert sorted((e.unit, e.step) for e in events) == [
+        (v, k) for v in ("fp", "hf") for k in (1, 2)
+    ]
+    assert [e.done_before for e in events] == [1, 2, 3, 4]
+    assert all(e.total == 4 for e in events)
+    for v in ("hf", "fp"):
+        assert (out / f"{v}.pvd").is_file() and (out / "state" / f"{v}.npz").is_file()
+
+
+def _checkpoint_step(out: Path, unit: str) -> int:
+    import numpy as np
+
+    with np.load(out / "state" / f"{unit}.npz") as z:
+        return int(z["step"])
+
+
+def _assert_rows_cover_checkpoints(out: Path, ref: dict) -> None:
+    """Every checkpointed step of every femur is in zones.csv, with the reference values."""
+    got = _zones(out)
+    for v in ("hf", "fp"):
+        if not (out / "state" / f"{v}.npz").is_file():
+            continue
+        k = _checkpoint_step(out, v)
+        for step in range(k + 1):
+            for z in {key[2] for key in ref if key[0] == v}:
+                assert (v, step, z) in got, (v, step, z)
+                _assert_same_rows({(v, step, z): got[v, step, z]}, ref, rel=1e-12)
+
+
+def test_injected_failure_with_two_jobs_then_resume(sequential, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(InjectedFailure):
+        run_study(_scenario(), out, in_process=True, jobs=2, fail_after=3)
+    assert json.loads((out / "summary.json").read_text())["status"] == "running"
+    ref = _zones(sequential)
+    _assert_rows_cover_checkpoints(out, ref)
+    resume_study(out, jobs=2)
+    got = _zones(out)
+    assert list(got) == list(ref)
+    _assert_same_rows(got, ref, rel=RESUMED)
+    assert json.loads((out / "summary.json").read_text())["status"] == "complete"
+    coupling = read_csv(out / "coupling.csv")  # no step lost, none repeated
+    assert sorted((r["femur"], r["step"]) for r in coupling) == [
+        (v, k) for v in ("fp", "hf") for k in (1, 2)
+    ]
+
+
+def test_a_failing_unit_stops_the_run_and_keeps_every_finished_step(sequential, tmp_path):
+    out = tmp_path / "run"
+    with pytest.raises(StudyError) as info:
+        run_study(_scenario(), out, in_process=True, jobs=2, fail_unit=("fp", 1))
+    msg = str(info.value)
+    assert msg.startswith("fp: injected coupling failure after step 1; every finished step")
+    assert str(out) in msg
+    ref = _zones(sequential)
+    assert _checkpoint_step(out, "fp") == 1
+    assert _checkpoint_step(out, "hf") >= 0
+    _assert_rows_cover_checkpoints(out, ref)
+    femurs = [r["femur"] for r in read_csv(out / "zones.csv")]
+    assert femurs == sorted(femurs, key=["hf", "fp"].index)  # written in the sequential order
+    # the other worker was stopped cleanly: the run resumes (here with one job) to the result
+    resume_study(out, jobs=1)
+    got = _zones(out)
+    assert list(got) == list(ref)
+    _assert_same_rows(got, ref, rel=RESUMED)
+
+
+@pytest.mark.parametrize("value", ["0", "-2"])
+def test_jobs_must_be_positive(tmp_path, capsys, value):
+    out = tmp_path / "run"
+    code = main(["run", "--jobs", value, "--out", str(out), "--in-process", "-q"])
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "--jobs" in err and value in err
+    assert not out.exists()
+    assert main(["run", "--resume", str(out), "--jobs", value, "-q"]) == 2
+    assert "--jobs" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--jobs"):
+        run_study(_scenario(), out, jobs=int(value))
