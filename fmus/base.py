@@ -105,6 +105,8 @@ class IntegerSpec:
     start: int
     minimum: int | None = None
     maximum: int | None = None
+    #: meaning of the values, for error messages (e.g. ``"0 = state, 1 = latest"``)
+    choices: str | None = None
 
 
 def guarded(default: Callable[..., Any] | None = None):
@@ -157,6 +159,9 @@ class VectorSlave(Fmi2Slave):
         self.mode = INSTANTIATED
         self.time = 0.0
         self.start_time = 0.0
+        #: True while :meth:`restore_extra_state` restores a state that came from
+        #: ``fmi2DeSerializeFMUstate`` (a checkpoint, possibly of another process)
+        self.restoring_deserialized = False
         self.resources_dir = Path(self.resources) if self.resources else None
         #: The builder writes one guid per build to ``resources/model/guid.txt``.
         guid_file = self.resources_dir / "model" / "guid.txt" if self.resources_dir else None
@@ -340,7 +345,11 @@ class VectorSlave(Fmi2Slave):
             if (spec.minimum is not None and v < spec.minimum) or (
                 spec.maximum is not None and v > spec.maximum
             ):
-                raise FmuError(f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]")
+                hint = f" ({spec.choices})" if spec.choices else ""
+                raise FmuError(
+                    f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]{hint}; "
+                    "nothing stored"
+                )
         self._int_values[idx] = vals
 
     def _empty_list(self, vrs, *_):
@@ -431,7 +440,8 @@ class VectorSlave(Fmi2Slave):
         """Restore what :meth:`extra_state` returned and rebuild derived objects.
 
         Called after the value buffer, time and mode are restored; ``state`` holds
-        fresh copies.
+        fresh copies. :attr:`restoring_deserialized` tells whether the state came from
+        ``fmi2DeSerializeFMUstate``.
         """
 
     # ------------------------------------------------------------------ FMI: state
@@ -469,12 +479,16 @@ class VectorSlave(Fmi2Slave):
         self.time = float(state["__time__"])
         self.start_time = float(state["__start_time__"])
         self.mode = str(state["__mode__"])
-        self.restore_extra_state(extra)
+        self.restoring_deserialized = bool(state.get("__deserialized__", False))
+        try:
+            self.restore_extra_state(extra)
+        finally:
+            self.restoring_deserialized = False
 
     @staticmethod
     def _fmu_state_to_bytes(state: dict[str, Any]) -> bytes:
         buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in state.items()})
+        np.savez(buf, **{k: np.asarray(v) for k, v in state.items() if k != "__deserialized__"})
         return buf.getvalue()
 
     @staticmethod
@@ -487,6 +501,7 @@ class VectorSlave(Fmi2Slave):
         for k in ("__format__", "__guid__", "__mode__"):
             if k in state:
                 state[k] = str(state[k])
+        state["__deserialized__"] = True
         return state
 
     # ------------------------------------------------------------------ XML

@@ -10,10 +10,14 @@ Variables (N coupling nodes, order of ``resources/model/coupling.npz``):
   the load boundary), ``max_von_mises`` (MPa), ``newton_iterations`` (1);
 - parameters: every numeric field of :class:`mechanics.config.MechanicsConfig`
   (``materials.<region>.lam`` ..., ``thickness``, ``newton.rtol`` ...; Integers
-  ``newton.max_iter``, ``newton.max_substeps``, ``intorder``).
+  ``newton.max_iter``, ``newton.max_substeps``, ``intorder``);
+- the FMU-level Integer parameter ``warm_start`` (not a ``MechanicsConfig`` field):
+  what ``fmi2SetFMUstate`` does with the Newton start and the factorization, see
+  :data:`WARM_START_DESCRIPTION`.
 
 ``doStep(t, H)`` solves equilibrium for the inputs held (their values at t + H),
-starting Newton from the previous displacement. Newton failure: fmi2Discard, state
+starting Newton from the previous displacement (``warm_start`` = 0) or from the
+latest solution computed (``warm_start`` = 1). Newton failure: fmi2Discard, state
 unchanged.
 """
 
@@ -25,6 +29,17 @@ import numpy as np
 
 from fmus import config_bridge
 from fmus.base import FmuError, VectorSlave, guarded
+
+#: ``warm_start`` values (the Integer parameter of the FMU).
+WARM_START_STATE, WARM_START_LATEST = 0, 1
+WARM_START_DESCRIPTION = (
+    "after fmi2SetFMUstate: 0 = state (default): Newton starts from the displacement of "
+    "the restored state with the factorization anchored in it, a restored step repeats "
+    "bit for bit; 1 = latest: Newton starts from the latest solution computed and keeps "
+    "the current factorization (much cheaper inside a coupling loop that rolls back at "
+    "every iteration; the result differs within the Newton tolerance). A state that was "
+    "deserialized, or restored with no step computed yet, is always restored as in 0."
+)
 
 
 def load_tagged_mesh(path: Path):
@@ -130,6 +145,16 @@ class Mechanics(VectorSlave):
             )
         for k in self._int_params:
             self.add_integer(k, description=f"MechanicsConfig.{k}", start=leaves[k], minimum=1)
+        # FMU-level option, not a MechanicsConfig field (registered last: the value
+        # references of the other Integer parameters are unchanged)
+        self.add_integer(
+            "warm_start",
+            description=WARM_START_DESCRIPTION,
+            start=WARM_START_STATE,
+            minimum=WARM_START_STATE,
+            maximum=WARM_START_LATEST,
+            choices="0 = state, 1 = latest",
+        )
         self.finalize_variables()
         # outputs other than psi and newton_iterations are computed on demand after a
         # step (a coupling iteration reads only psi; the post-processing costs about a
@@ -144,7 +169,11 @@ class Mechanics(VectorSlave):
         self.solver = None
         self._solver_key = None
         self._tmesh = None
+        #: displacement of the current state (what the FMU state carries)
         self.u: np.ndarray | None = None
+        #: latest displacement solved by doStep (Newton start with warm_start = 1);
+        #: None before the first step and after an exact restore
+        self._latest: np.ndarray | None = None
 
     # ------------------------------------------------------------------ numerics
     def _parameter_values(self) -> dict:
@@ -152,15 +181,18 @@ class Mechanics(VectorSlave):
         values.update({k: self.integer(k) for k in self._int_params})
         return values
 
-    def _ensure_solver(self) -> None:
-        """(Re)build the solver when the parameters differ from the current one's."""
+    def _ensure_solver(self) -> bool:
+        """(Re)build the solver when the parameters differ from the current one's.
+
+        Returns True if a solver was built.
+        """
         import mechanics.errors
         from mechanics.solver import MechanicsSolver
 
         values = self._parameter_values()
         key = tuple(sorted(values.items()))
         if self.solver is not None and key == self._solver_key:
-            return
+            return False
         try:
             config = config_bridge.from_tree(config_bridge.replace_leaves(self._tree, values))
         except mechanics.errors.MechanicsError as exc:
@@ -173,17 +205,25 @@ class Mechanics(VectorSlave):
                 f"the mesh has {solver.n_coupling} coupling nodes, the FMU interface {self.n_nodes}"
             )
         self.solver, self._solver_key = solver, key
+        return True
 
-    def _solve(self):
-        """Solve for the held inputs from the last displacement; (solution, error text)."""
+    @property
+    def warm_start_latest(self) -> bool:
+        """True if ``warm_start`` is 1 (latest)."""
+        return self.integer("warm_start") == WARM_START_LATEST
+
+    def _solve(self, u0: np.ndarray | None = None):
+        """Solve for the held inputs from ``u0`` (default: the state's displacement)."""
         import mechanics.errors
 
+        if u0 is None:
+            u0 = self.u
         try:
             sol = self.solver.solve(
                 self.array("rho").copy(),
                 self.real("load"),
                 self.real("load_angle"),
-                u0=None if self.u is None else self.u.copy(),
+                u0=None if u0 is None else u0.copy(),
             )
         except mechanics.errors.MechanicsError as exc:
             raise FmuError(str(exc)) from None
@@ -228,6 +268,7 @@ class Mechanics(VectorSlave):
         """Build the solver from the parameters and solve for the initial inputs."""
         self._ensure_solver()
         self.u = None
+        self._latest = None
         sol = self._solve()
         if not sol.newton.converged:
             raise FmuError(f"initial equilibrium failed: {sol.newton.message}")
@@ -235,11 +276,19 @@ class Mechanics(VectorSlave):
         self._set_outputs(self.u, sol.newton.iterations)
 
     def on_step(self, t: float, h: float) -> tuple[bool, str]:
-        """Solve at t + h with the held inputs; discard (state unchanged) on Newton failure."""
-        sol = self._solve()
+        """Solve at t + h with the held inputs; discard (state unchanged) on Newton failure.
+
+        With ``warm_start`` = 1 Newton starts from the latest solution; if that fails,
+        once more from the state's displacement before the step is discarded.
+        """
+        latest = self._latest if self.warm_start_latest else None
+        sol = self._solve(latest)
+        if not sol.newton.converged and latest is not None:
+            sol = self._solve()
         if not sol.newton.converged:
             return False, f"mechanics Newton failed: {sol.newton.message}"
         self.u = np.array(sol.u, copy=True)
+        self._latest = self.u
         self.set_array("psi", self.solver.psi_nodal(self.u))
         self.set_array("newton_iterations", float(sol.newton.iterations))
         self._pending = (self.u.copy(), self.array("rho").copy())
@@ -262,32 +311,50 @@ class Mechanics(VectorSlave):
         return state
 
     def restore_extra_state(self, state) -> None:
-        """Restore the displacement and the factorization anchor; rebuild the solver if needed."""
+        """Restore the displacement and select the factorization (see ``warm_start``).
+
+        The state's displacement ``u`` is always restored (it is what a later
+        ``fmi2GetFMUstate`` carries, and the Newton start with ``warm_start`` = 0). The
+        factorization anchored in the state is selected (or rebuilt) unless
+        ``warm_start`` = 1 and this instance has a latest solution of the same model
+        from an in-memory state: then the latest solution stays the Newton start and
+        the current factorization is kept. A deserialized state (a checkpoint, maybe
+        from another process) or a restore before any step, or one that rebuilt the
+        solver, is always restored exactly.
+        """
         u = np.asarray(state["u"], dtype=float)
         self.u = u.copy() if u.size else None
         self._pending = None  # a state holds every output computed
-        if self.mode in ("step", "terminated"):
-            self._ensure_solver()
-            if self.u is not None and self.u.shape != (self.solver.n_dofs,):
-                raise FmuError(
-                    f"state displacement has {self.u.size} dofs, the model {self.solver.n_dofs}"
-                )
-            fu = np.asarray(state.get("factor.u", np.zeros(0)), dtype=float)
-            fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
-            if fu.size and fu.shape != (self.solver.n_dofs,):
-                raise FmuError(
-                    f"state factorization anchor has {fu.size} dofs, the model {self.solver.n_dofs}"
-                )
-            if fu.size == 0:
-                # no factorization yet in that state (e.g. the unloaded initial state):
-                # factorize at the state itself, a deterministic choice that repeated
-                # restores of the same state find kept (full Newton every time otherwise)
-                fu = np.zeros(self.solver.n_dofs) if self.u is None else self.u.copy()
-                fr = self.array("rho").copy()
-            try:
-                self.solver.set_factor_anchor({"u": fu, "rho": fr})
-            except ValueError as exc:
-                raise FmuError(f"state factorization anchor: {exc}") from None
+        if self.mode not in ("step", "terminated"):
+            self._latest = None
+            return
+        rebuilt = self._ensure_solver()
+        n_dofs = self.solver.n_dofs
+        if self.u is not None and self.u.shape != (n_dofs,):
+            raise FmuError(f"state displacement has {self.u.size} dofs, the model {n_dofs}")
+        fu = np.asarray(state.get("factor.u", np.zeros(0)), dtype=float)
+        fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
+        if fu.size and fu.shape != (n_dofs,):
+            raise FmuError(f"state factorization anchor has {fu.size} dofs, the model {n_dofs}")
+        keep_latest = (
+            self.warm_start_latest
+            and self._latest is not None
+            and not rebuilt
+            and not self.restoring_deserialized
+        )
+        if keep_latest:
+            return
+        self._latest = None  # exact restore: the next step starts from the state's u
+        if fu.size == 0:
+            # no factorization yet in that state (e.g. the unloaded initial state):
+            # factorize at the state itself, a deterministic choice that repeated
+            # restores of the same state find kept (full Newton every time otherwise)
+            fu = np.zeros(n_dofs) if self.u is None else self.u.copy()
+            fr = self.array("rho").copy()
+        try:
+            self.solver.set_factor_anchor({"u": fu, "rho": fr})
+        except ValueError as exc:
+            raise FmuError(f"state factorization anchor: {exc}") from None
 
 
 def _unit(path: str) -> str:

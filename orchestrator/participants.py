@@ -461,19 +461,52 @@ def _start_value(md: Any, name: str, default: float) -> float:
     return default
 
 
+#: ``warm_start`` keyword of :func:`mechanics_fmu` -> value of the FMU parameter
+_MECHANICS_WARM_START = {"state": 0, "latest": 1}
+
+
 def mechanics_fmu(
     path: str,
     load: Callable[[float], tuple[float, float]],
     *,
     parameters: Mapping[str, Any] | None = None,
     name: str = "mechanics",
+    warm_start: str = "latest",
 ) -> FMUParticipant:
     """Open the Mechanics FMU as a participant: input ``rho[i]``, output ``psi[i]``.
 
     Before every ``doStep(t, H)`` the scalar inputs ``load`` and ``load_angle``
     are set to ``load(t + H)`` (the same backward-Euler load as
     :class:`MechanicsParticipant`).
+
+    Parameters
+    ----------
+    warm_start
+        ``"latest"`` (default, as :class:`MechanicsParticipant`): sets the FMU
+        parameter ``warm_start = 1``, so after each rollback by FMU state Newton
+        starts from the latest solution and keeps the current factorization (the
+        result differs within the Newton tolerance). ``"state"``: ``warm_start =
+        0``, a restored step repeats bit for bit (the FMU's own default). A
+        ``parameters["warm_start"]`` given explicitly wins.
     """
+    if warm_start not in _MECHANICS_WARM_START:
+        raise ParticipantConfigError(
+            f"mechanics_fmu: warm_start={warm_start!r} is not one of "
+            f"{', '.join(repr(k) for k in _MECHANICS_WARM_START)}"
+        )
+    p = dict(parameters or {})
+    if "warm_start" not in p:
+        import fmpy
+
+        md = fmpy.read_model_description(str(path))
+        if any(v.name == "warm_start" for v in md.modelVariables):
+            p["warm_start"] = _MECHANICS_WARM_START[warm_start]
+        elif warm_start != "state":
+            raise ParticipantConfigError(
+                f"mechanics_fmu: warm_start={warm_start!r} needs the FMU parameter "
+                f"'warm_start', which {path} does not have (built by an older "
+                "bone-cosim: rebuild it, or pass warm_start='state')"
+            )
 
     def step_inputs(t: float, H: float) -> dict[str, float]:
         f, a = load(t + H)
@@ -483,7 +516,7 @@ def mechanics_fmu(
         path,
         inputs={"rho": "rho"},
         outputs={"psi": "psi"},
-        parameters=parameters,
+        parameters=p,
         bounds={"psi": (0.0, np.inf)},
         step_inputs=step_inputs,
         name=name,

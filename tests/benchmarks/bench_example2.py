@@ -9,7 +9,8 @@ tolerance 1e-6 on rho and psi, as ``orchestrator/scenarios/example2.toml``):
   ``--plain-factor`` also SuperLU with partial pivoting, what ``spsolve`` does);
 - the coupled run in process (``MechanicsParticipant`` + ``BiologyParticipant``);
 - the same run through the FMUs (built once, build time not counted; ``--no-fmu``
-  skips it);
+  skips it; ``--fmu-warm-start latest|state`` chooses the Mechanics.fmu rollback mode,
+  default latest as the in-process participant);
 - the monolithic reference on the same steps (``--no-mono`` skips it);
 
 and prints time per step, time per step / one factorization, FMU / in-process,
@@ -136,7 +137,7 @@ def one_variant(sc, variant: str, a, fmu_root: Path) -> dict:
         t0 = time.perf_counter()
         paths = build_model_fmus(tmesh, sv.mechanics, sv.biology, d)
         out["fmu_build"] = time.perf_counter() - t0
-        fm = mechanics_fmu(str(paths["Mechanics"]), load)
+        fm = mechanics_fmu(str(paths["Mechanics"]), load, warm_start=a.fmu_warm_start)
         fb = biology_fmu(str(paths["Biology"]))
         try:
             res_f, dts_f = coupled(sv, fm, fb, rho0, a.steps)
@@ -201,6 +202,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-fmu", dest="fmu", action="store_false")
     ap.add_argument("--no-mono", dest="mono", action="store_false")
     ap.add_argument("--plain-factor", action="store_true")
+    ap.add_argument(
+        "--fmu-warm-start",
+        default="latest",
+        choices=("latest", "state"),
+        help="Mechanics.fmu warm_start through mechanics_fmu (default latest, as in process)",
+    )
     ap.add_argument("--scaling", action="store_true")
     ap.add_argument("--scaling-steps", type=int, default=3)
     ap.add_argument("--out", type=Path, default=None, help="directory for the FMUs")
@@ -250,7 +257,8 @@ def main(argv=None) -> int:
         if "fmu" in r:
             fm, fm2 = per_step(r["fmu"])
             print(
-                f"  FMU GS:        {fm:.2f} s/step (steps 2..: {fm2:.2f}), coupling iterations "
+                f"  FMU GS (warm_start={a.fmu_warm_start}): {fm:.2f} s/step (steps 2..: "
+                f"{fm2:.2f}), coupling iterations "
                 f"{r['fmu_iters'].tolist()}; FMU / in-process = {fm / ip:.2f} "
                 f"(steps 2..: {fm2 / ip2:.2f}); per step / factorization = "
                 f"{fm / f['symmetric']:.2f}; max |rho_FMU - rho_inproc| = "

@@ -45,8 +45,8 @@ def model(tmp_path_factory):
     return MechanicsSolver(tm, cfg), paths
 
 
-def fmu_run(paths, cfg, time, load_fn=load):
-    M = mechanics_fmu(str(paths["Mechanics"]), load_fn)
+def fmu_run(paths, cfg, time, load_fn=load, warm_start="latest"):
+    M = mechanics_fmu(str(paths["Mechanics"]), load_fn, warm_start=warm_start)
     B = biology_fmu(str(paths["Biology"]))
     try:
         rho0 = B.get_outputs()["rho"]
@@ -59,7 +59,7 @@ def fmu_run(paths, cfg, time, load_fn=load):
 def test_iterative_run_through_fmus_equals_in_process(model):
     solver, paths = model
     cfg = tight(1e-10, acceleration="iqn_ils")
-    rf = fmu_run(paths, cfg, TIME)
+    rf = fmu_run(paths, cfg, TIME, warm_start="state")  # exact repeats of restored steps
     ri = run(solver, cfg, warm_start="state")  # what an FMU rolled back by state does
     # every step rolled the FMUs back by FMU state several times
     assert min(s.iterations for s in rf.steps[1:]) >= 3
@@ -126,7 +126,7 @@ def test_local_jacobian_through_fmus_equals_in_process(model):
         B.terminate()
     from mechanics.solver import MechanicsSolver
 
-    rf = fmu_run(paths, cfg, TIME)
+    rf = fmu_run(paths, cfg, TIME, warm_start="state")
     # fresh solvers: a solver's kept factorizations (from earlier tests) steer its iterates
     ri = run(MechanicsSolver(solver.tmesh, solver.config), cfg, warm_start="state")
     plain_cfg = tight(1e-10, acceleration="iqn_ils")
@@ -134,3 +134,48 @@ def test_local_jacobian_through_fmus_equals_in_process(model):
     assert rf.iterations.tolist() == ri.iterations.tolist()
     assert rf.iterations.sum() != plain.iterations.sum()  # the hint was used via FMI
     np.testing.assert_allclose(rf.final["rho"], ri.final["rho"], rtol=0, atol=1e-9 * 800)
+
+
+def test_mechanics_fmu_warm_start_keyword(model, monkeypatch):
+    """``warm_start`` sets the FMU parameter; bad values and older FMUs are refused."""
+    import fmpy
+
+    from orchestrator.participants import ParticipantConfigError
+
+    _, paths = model
+    path = str(paths["Mechanics"])
+    for kw, code in (({}, 1), ({"warm_start": "latest"}, 1), ({"warm_start": "state"}, 0)):
+        M = mechanics_fmu(path, load, **kw)
+        try:
+            assert M.fmu.getInteger([M._byname["warm_start"].valueReference]) == [code], kw
+        finally:
+            M.terminate()
+    with pytest.raises(ParticipantConfigError, match="warm_start='fast'"):
+        mechanics_fmu(path, load, warm_start="fast")
+
+    # an FMU of an older build, without the parameter
+    real = fmpy.read_model_description
+
+    def without_warm_start(*args, **kwargs):
+        md = real(*args, **kwargs)
+        md.modelVariables = [v for v in md.modelVariables if v.name != "warm_start"]
+        return md
+
+    monkeypatch.setattr(fmpy, "read_model_description", without_warm_start)
+    with pytest.raises(ParticipantConfigError, match="warm_start='latest' needs the FMU parameter"):
+        mechanics_fmu(path, load)
+    mechanics_fmu(path, load, warm_start="state").terminate()  # what an older FMU does
+
+
+def test_iterative_run_through_fmus_latest_equals_in_process_latest(model):
+    """The default FMU participant (warm_start latest) against the in-process default."""
+    from mechanics.solver import MechanicsSolver
+
+    solver, paths = model
+    cfg = tight(1e-10, acceleration="iqn_ils")
+    rf = fmu_run(paths, cfg, TIME)  # default: latest
+    ri = run(MechanicsSolver(solver.tmesh, solver.config), cfg)  # default: latest
+    assert min(s.iterations for s in rf.steps[1:]) >= 3
+    # the same arithmetic (measured: identical); allow one iteration either way
+    assert np.all(np.abs(rf.iterations - ri.iterations) <= 1), (rf.iterations, ri.iterations)
+    np.testing.assert_allclose(rf.final["rho"], ri.final["rho"], rtol=1e-8, atol=0)

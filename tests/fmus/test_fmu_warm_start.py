@@ -1,0 +1,222 @@
+"""Mechanics.fmu parameter ``warm_start`` (0 = state, 1 = latest), coarse healthy femur."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from fmpy.fmi1 import FMICallException
+
+pytestmark = pytest.mark.fmu
+
+STATE, LATEST = 0, 1
+
+
+def rho_field(n: int, scale: float = 1.0) -> np.ndarray:
+    return scale * (800.0 + 300.0 * np.sin(np.linspace(0.0, 7.0, n)))
+
+
+def init_mechanics(m, mode: int, **inputs) -> None:
+    m.slave.setupExperiment(startTime=0.0)
+    m.slave.enterInitializationMode()
+    m.slave.setInteger([m.vr["warm_start"]], [mode])
+    for k, v in inputs.items():
+        if np.ndim(v):
+            m.set_array(k, v)
+        else:
+            m.set(**{k: v})
+    m.slave.exitInitializationMode()
+
+
+def state_u(m, state) -> np.ndarray:
+    """The displacement a state carries (from its serialized form)."""
+    data = m.slave.serializeFMUstate(state)
+    with np.load(io.BytesIO(bytes(data)), allow_pickle=False) as z:
+        return np.array(z["u"])
+
+
+def newton_iterations(m) -> int:
+    return int(m.get(["newton_iterations"])[0])
+
+
+# ---------------------------------------------------------------- the parameter
+def test_warm_start_parameter_is_described_with_default_state(open_fmu):
+    m = open_fmu("Mechanics")
+    v = {x.name: x for x in m.md.modelVariables}["warm_start"]
+    assert (v.type, v.causality, v.variability) == ("Integer", "parameter", "fixed")
+    assert (v.start, v.min, v.max) == ("0", "0", "1")
+    assert "0 = state" in v.description and "1 = latest" in v.description
+    # value references of the MechanicsConfig Integer parameters come first, unchanged
+    ints = [x for x in m.md.modelVariables if x.type == "Integer"]
+    assert ints[-1].name == "warm_start"
+    m.init()
+    assert m.slave.getInteger([m.vr["warm_start"]]) == [0]
+
+
+def test_bad_warm_start_value_is_an_error_naming_it(open_fmu, capsys):
+    m = open_fmu("Mechanics")
+    m.slave.setupExperiment(startTime=0.0)
+    m.slave.enterInitializationMode()
+    for bad in (2, -1):
+        with pytest.raises(FMICallException) as e:
+            m.slave.setInteger([m.vr["warm_start"]], [bad])
+        assert int(e.value.status) == 3  # fmi2Error
+        out = capsys.readouterr().out
+        assert "warm_start" in out and "0 = state, 1 = latest" in out
+    assert m.slave.getInteger([m.vr["warm_start"]]) == [0]  # nothing stored
+    m.slave.setInteger([m.vr["warm_start"]], [1])
+    m.slave.exitInitializationMode()
+    m.slave.doStep(0.0, 0.05)
+    with pytest.raises(FMICallException):  # fixed after initialization
+        m.slave.setInteger([m.vr["warm_start"]], [0])
+
+
+# ---------------------------------------------------------------- latest mode
+def test_latest_restore_then_step_gives_the_converged_solution_of_the_restored_inputs(
+    built, open_fmu
+):
+    """After setFMUstate in latest mode: the state's values are back, the step converges."""
+    from mechanics.solver import MechanicsSolver
+
+    m = open_fmu("Mechanics")
+    n = len(m.array_vrs("rho"))
+    init_mechanics(m, LATEST, rho=rho_field(n), load=800.0)
+    m.slave.doStep(0.0, 0.05)
+    psi_s, u_s = m.get_array("psi"), None
+    state = m.slave.getFMUstate()
+    u_s = state_u(m, state)
+    # a different step moves the latest solution and the factorization away
+    m.set(load=2200.0)
+    m.set_array("rho", rho_field(n, 0.8))
+    m.slave.doStep(0.05, 0.05)
+    m.slave.setFMUstate(state)
+    # time, inputs, outputs and the state's displacement are the state's
+    assert m.get(["load"])[0] == 800.0
+    assert np.array_equal(m.get_array("rho"), rho_field(n))
+    assert np.array_equal(m.get_array("psi"), psi_s)
+    again = m.slave.getFMUstate()
+    assert np.array_equal(state_u(m, again), u_s)
+    m.slave.freeFMUstate(again)
+    with pytest.raises(FMICallException):
+        m.slave.doStep(0.1, 0.05)  # the time is the state's 0.05
+    # step with new inputs: the converged solution of those inputs
+    rho_x = rho_field(n, 1.1)
+    m.set(load=1500.0)
+    m.set_array("rho", rho_x)
+    m.slave.doStep(0.05, 0.05)
+    s = MechanicsSolver(built.tmesh, built.mechanics_config)
+    ref = s.solve(rho_x, 1500.0, -90.0).u  # cold, in process
+    want = s.psi_nodal(ref)
+    got = m.get_array("psi")
+    # both within the Newton tolerance (rtol 1e-8 on the residual) of the same solution
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-6 * np.max(want))
+    zone = m.get(["zone1.von_mises"])[0]
+    assert zone == pytest.approx(s.outputs(ref, rho_x)["zone_von_mises"]["zone1"], rel=1e-6)
+    m.slave.freeFMUstate(state)
+
+
+def test_latest_keeps_the_latest_solution_as_newton_start(open_fmu):
+    """Repeat a restored step with the same inputs: latest starts at the answer."""
+    runs = {}
+    for mode in (STATE, LATEST):
+        m = open_fmu("Mechanics", f"m{mode}")
+        n = len(m.array_vrs("rho"))
+        init_mechanics(m, mode, rho=rho_field(n), load=600.0)
+        state = m.slave.getFMUstate()
+        its, psis = [], []
+        for _ in range(2):
+            m.slave.setFMUstate(state)
+            m.set(load=1800.0)
+            m.set_array("rho", rho_field(n, 1.05))
+            m.slave.doStep(0.0, 0.05)
+            its.append(newton_iterations(m))
+            psis.append(m.get_array("psi"))
+        m.slave.freeFMUstate(state)
+        runs[mode] = (its, psis)
+    its, psis = runs[STATE]
+    assert its[0] == its[1] >= 2 and np.array_equal(psis[0], psis[1])  # bit for bit
+    its_l, psis_l = runs[LATEST]
+    assert its_l[0] == its[0] and np.array_equal(psis_l[0], psis[0])  # same first solve
+    assert its_l[1] <= 1  # Newton starts at the solution of these very inputs
+    np.testing.assert_allclose(psis_l[1], psis[1], rtol=0, atol=1e-8 * np.max(psis[1]))
+
+
+def test_latest_state_serialized_continues_identically_in_a_fresh_instance(open_fmu):
+    """A deserialized state is a checkpoint: restored exactly, also in latest mode."""
+    a = open_fmu("Mechanics", "a")
+    n = len(a.array_vrs("rho"))
+    init_mechanics(a, LATEST, rho=rho_field(n), load=900.0)
+    a.set(load=1400.0)
+    a.slave.doStep(0.0, 0.05)
+    data = a.slave.serializeFMUstate(a.slave.getFMUstate())
+    fresh = open_fmu("Mechanics", "fresh")
+    fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(data))
+    assert fresh.slave.getInteger([fresh.vr["warm_start"]]) == [LATEST]  # part of the state
+    for f in (a, fresh):
+        f.set(load=1700.0)
+        f.set_array("rho", rho_field(n, 0.95))
+        f.slave.doStep(0.05, 0.05)
+    assert np.array_equal(a.get_array("psi"), fresh.get_array("psi"))
+    # an initialized fresh instance (it has its own initial solve) restores exactly too
+    b = open_fmu("Mechanics", "b")
+    init_mechanics(b, LATEST)
+    b.slave.setFMUstate(b.slave.deSerializeFMUstate(data))
+    b.set(load=1700.0)
+    b.set_array("rho", rho_field(n, 0.95))
+    b.slave.doStep(0.05, 0.05)
+    assert np.array_equal(a.get_array("psi"), b.get_array("psi"))
+
+
+def test_latest_coupled_run_equals_in_process_latest(built):
+    """Coarse femur, 3 growth steps: FMU latest vs in-process latest, same master."""
+    from mechanics.activities import LoadConfig, load_at
+    from mechanics.solver import MechanicsSolver
+    from orchestrator.convergence import ConvergenceMeasure
+    from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
+    from orchestrator.participants import (
+        BiologyParticipant,
+        MechanicsParticipant,
+        biology_fmu,
+        mechanics_fmu,
+    )
+
+    lc = LoadConfig(kind="growth")
+
+    def load(t: float) -> tuple[float, float]:
+        f, ang = load_at(t, lc)
+        return float(f), float(ang)
+
+    cfg = CouplingConfig(
+        measures=(
+            ConvergenceMeasure(field="rho", kind="relative", tol=1e-9),
+            ConvergenceMeasure(field="psi", kind="relative", tol=1e-9),
+        ),
+        acceleration="iqn_ils",
+        initial_jacobian="local",
+        max_iterations=100,
+    )
+    tc = TimeConfig(t_end=0.15, dt=0.05)
+    solver = MechanicsSolver(built.tmesh, built.mechanics_config)
+    rho0 = np.full(solver.n_coupling, built.biology_params.rho_ref)
+    ri = run_coupled(
+        MechanicsParticipant(solver, load, rho0, warm_start="latest"),
+        BiologyParticipant(built.biology_params, rho0),
+        tc,
+        cfg,
+        rho0=rho0,
+    )
+    M = mechanics_fmu(str(built.mechanics), load)  # default: latest
+    B = biology_fmu(str(built.biology))
+    try:
+        assert M.fmu.getInteger([M._byname["warm_start"].valueReference]) == [LATEST]
+        rf = run_coupled(M, B, tc, cfg, rho0=rho0)
+    finally:
+        M.terminate()
+        B.terminate()
+    assert min(ri.iterations) >= 3  # rolled back by FMU state at every iteration
+    assert np.all(np.abs(rf.iterations - ri.iterations) <= 1), (rf.iterations, ri.iterations)
+    np.testing.assert_allclose(rf.final["rho"], ri.final["rho"], rtol=1e-8, atol=0)
+    np.testing.assert_allclose(
+        rf.final["psi"], ri.final["psi"], rtol=0, atol=1e-7 * np.max(ri.final["psi"])
+    )
