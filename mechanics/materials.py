@@ -130,6 +130,33 @@ def _condense(P, P33, A, A_ab33, A_33cd, A_3333, psi, J, l3) -> Response:
     return Response(P=P, A=A, psi=psi, lambda3=l3, P33=P33, J=J)
 
 
+def _neo_hookean_log_lambda3(lnJ2: np.ndarray, lam, mu, max_iter: int = 60) -> np.ndarray:
+    """``x = ln lambda3`` of plane-stress neo-Hookean from ``ln J2`` (NaN where ``ln J2`` is).
+
+    Newton on ``g(x) = mu (e^(2x) - 1) + lam (ln J2 + x)`` from the second-order
+    start (``e^(2x) ~ 1 + 2x + 2x^2``), which leaves two iterations at small strain.
+    """
+    c = 2.0 * mu + lam
+    x = -lam * lnJ2 / c
+    x = np.clip(x - 2.0 * mu * x * x / c, -10.0, 10.0)
+    mu2 = 2.0 * mu
+    for _ in range(max_iter):
+        e2x = np.exp(2.0 * x)
+        dx = (mu * (e2x - 1.0) + lam * (lnJ2 + x)) / (mu2 * e2x + lam)
+        x = x - dx
+        m = np.max(np.abs(dx)) if dx.size else 0.0
+        if m <= 1e-15:  # every point converged
+            break
+        if np.isfinite(m):
+            if m <= 1e-13 and np.all(np.abs(dx) <= 1e-15 * (1.0 + np.abs(x))):
+                break
+        else:  # some points without a solution (NaN): test the others
+            fin = np.isfinite(dx)
+            if np.all(np.abs(dx[fin]) <= 1e-15 * (1.0 + np.abs(x[fin]))):
+                break
+    return x
+
+
 def neo_hookean_lambda3(
     J2: np.ndarray, lam: np.ndarray | float, mu: np.ndarray | float, *, max_iter: int = 60
 ) -> np.ndarray:
@@ -144,18 +171,58 @@ def neo_hookean_lambda3(
     mu = np.broadcast_to(np.asarray(mu, dtype=float), J2.shape)
     with np.errstate(invalid="ignore", divide="ignore"):
         lnJ2 = np.where(J2 > 0.0, np.log(np.where(J2 > 0.0, J2, 1.0)), np.nan)
-    # Linearized start: x ~ -lam lnJ2 / (2 mu + lam).
-    x = -lam * lnJ2 / (2.0 * mu + lam)
-    x = np.clip(x, -10.0, 10.0)
-    for _ in range(max_iter):
-        e2x = np.exp(2.0 * x)
-        g = mu * (e2x - 1.0) + lam * (lnJ2 + x)
-        dx = g / (2.0 * mu * e2x + lam)
-        x = x - dx
-        fin = np.isfinite(dx)
-        if np.all(np.abs(dx[fin]) <= 1e-15 * (1.0 + np.abs(x[fin]))):
-            break
-    return np.exp(x)
+        return np.exp(_neo_hookean_log_lambda3(lnJ2, lam, mu, max_iter))
+
+
+def neo_hookean_stress(
+    F: np.ndarray,
+    lam: np.ndarray | float,
+    mu: np.ndarray | float,
+    hypothesis: str,
+    weight: np.ndarray | None = None,
+    *,
+    energy: bool = False,
+) -> tuple[np.ndarray, bool] | tuple[np.ndarray, bool, np.ndarray]:
+    """In-plane P of neo-Hookean (times ``weight``) without the tangent: the residual kernel.
+
+    The same stress as :func:`neo_hookean` (``P = mu F + (lam ln J - mu) F^-T``, with
+    ``lambda3`` from :func:`neo_hookean_lambda3` in plane stress), in fewer array
+    operations: ``ln J = ln J2 + ln lambda3`` from the lambda3 Newton, ``F^-T`` as
+    the cofactor over ``J2``, the density weight folded into the two coefficients.
+
+    Returns
+    -------
+    P, ok[, psi]
+        ``P`` (2, 2, ...) times ``weight``; ``ok`` False if some point has
+        ``J <= 0`` or no lambda3; with ``energy`` also psi (unweighted).
+    """
+    F00, F01, F10, F11 = F[0, 0], F[0, 1], F[1, 0], F[1, 1]
+    J2 = F00 * F11 - F01 * F10
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ok = bool(np.all(J2 > 0.0))
+        lnJ2 = np.log(J2) if ok else np.where(J2 > 0.0, np.log(np.where(J2 > 0.0, J2, 1.0)), np.nan)
+        if hypothesis == "plane_strain":
+            x = 0.0
+            l3sq = 1.0
+        else:
+            x = _neo_hookean_log_lambda3(lnJ2, lam, mu)
+            l3sq = np.exp(2.0 * x)
+            ok = ok and bool(np.all(np.isfinite(x)))
+        lnJ = lnJ2 + x
+        a = mu if weight is None else mu * weight
+        b = (lam * lnJ - mu) / J2
+        if weight is not None:
+            b = b * weight
+    P = np.empty_like(F)
+    P[0, 0] = a * F00 + b * F11
+    P[0, 1] = a * F01 - b * F10
+    P[1, 0] = a * F10 - b * F01
+    P[1, 1] = a * F11 + b * F00
+    if not energy:
+        return P, ok
+    I1 = F00 * F00 + F01 * F01 + F10 * F10 + F11 * F11 + l3sq
+    psi = 0.5 * lam * lnJ**2 + 0.5 * mu * (I1 - 3.0 - 2.0 * lnJ)
+    return P, ok, psi
 
 
 def svk_lambda3(F: np.ndarray, lam: np.ndarray | float, mu: np.ndarray | float) -> np.ndarray:

@@ -111,12 +111,24 @@ class FactorCache:
         ``(u, context)`` of the current factorization, or None.
     """
 
-    def __init__(self, rate: float = 0.3, pivot_threshold: float = 1e-3, keep: int = 4) -> None:
+    def __init__(
+        self,
+        rate: float = 0.3,
+        pivot_threshold: float = 1e-3,
+        keep: int = 4,
+        anderson: int = 5,
+        cold_chord: bool = True,
+    ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
         if keep < 1:
             raise ValueError(f"FactorCache keep={keep!r} must be >= 1")
+        if anderson < 0:
+            raise ValueError(f"FactorCache anderson={anderson!r} must be >= 0")
         self.rate = float(rate)
+        self.anderson = int(anderson)
+        self.window = 2
+        self.cold_chord = bool(cold_chord)
         self.pivot_threshold = float(pivot_threshold)
         self.keep = int(keep)
         self.factorizations = 0
@@ -200,6 +212,72 @@ _ROUNDOFF = 1e-12
 Evaluate = Callable[[np.ndarray, float], tuple[np.ndarray, sp.csr_matrix]]
 
 
+class _Anderson:
+    """Anderson mixing (type II, depth ``m``) of the chord map ``x -> x + f(x)``.
+
+    ``f(x) = -K_a^-1 r(x)`` is the chord increment with the kept factorization.
+    The accelerated increment is ``f_k - (dX + dF) gamma`` with ``gamma`` the
+    least-squares fit ``min ||f_k - dF gamma||`` over the last ``m`` differences of
+    iterates (``dX``) and chord increments (``dF``). In the linear limit this is
+    GMRES preconditioned by the kept factorization; it costs a few dot products
+    of free-dof vectors per iteration (no BLAS: einsum), and is deterministic.
+    """
+
+    def __init__(self, depth: int) -> None:
+        self.depth = depth
+        self.reset()
+
+    def reset(self) -> None:
+        self.dX: list[np.ndarray] = []
+        self.dF: list[np.ndarray] = []
+        self.x: np.ndarray | None = None
+        self.f: np.ndarray | None = None
+
+    def step(self, x: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Increment for the iterate ``x`` (free dofs) whose chord increment is ``f``."""
+        if self.depth == 0:
+            return f
+        if self.x is not None:
+            self.dX.append(x - self.x)
+            self.dF.append(f - self.f)
+            if len(self.dF) > self.depth:
+                del self.dX[0], self.dF[0]
+        self.x, self.f = x.copy(), f
+        if not self.dF:
+            return f
+        D = np.array(self.dF)  # (m, n)
+        G = np.einsum("in,jn->ij", D, D)
+        d = np.sqrt(np.diag(G))
+        if not np.all(np.isfinite(G)) or np.any(d == 0.0):
+            self.reset()
+            return f
+        Gn = G / np.outer(d, d)
+        bn = np.einsum("in,n->i", D, f) / d
+        gamma = np.linalg.lstsq(Gn, bn, rcond=1e-10)[0] / d
+        out = f.copy()
+        for g, dx, df in zip(gamma, self.dX, self.dF, strict=True):
+            out -= g * (dx + df)
+        return out
+
+
+def _slow(res_hist: list[float], r: np.ndarray | None, cache: FactorCache) -> bool:
+    """Refactorization test of a chord run at the latest residual ``res_hist[-1]``.
+
+    Refactorize if the last step was inadmissible (``r`` None) or increased the
+    residual, or (with acceleration) if the last two steps together reduced it by
+    less than ``rate**2`` (the first step of an accelerated run is a plain chord
+    step; Anderson needs a second one to act); without acceleration, if the last
+    step reduced it by less than ``rate``.
+    """
+    if r is None or res_hist[-1] > res_hist[-2]:
+        return True
+    if cache.anderson == 0 or cache.window == 1:
+        return res_hist[-1] > cache.rate * res_hist[-2]
+    k = len(res_hist)
+    # steps since the last refactorization are counted through the history length
+    return k >= 3 and res_hist[-1] > cache.rate**2 * res_hist[-3]
+
+
 def _newton_run(
     evaluate: Evaluate,
     u: np.ndarray,
@@ -210,57 +288,88 @@ def _newton_run(
     length_scale: float,
     cache: FactorCache | None = None,
     residual: Callable[[np.ndarray, float], np.ndarray] | None = None,
+    full: bool = False,
 ) -> tuple[np.ndarray, bool, list[float], list[float], str]:
     """One Newton run at a fixed load fraction; returns (u, ok, res, inc, message).
 
-    With ``cache`` and ``residual``: full Newton if the cache is empty at the start,
-    else chord iterations with refactorization on slow contraction (module docstring).
+    With ``cache`` and ``residual``: chord iterations (Anderson-accelerated) with the
+    kept factorization, refactorized on slow contraction at the best iterate so
+    far; without a kept factorization the first tangent is factorized at ``u``
+    (``cache.cold_chord``) or every iteration is full Newton (``full``, or
+    ``cold_chord=False``). See the module docstring.
     """
     u = u.copy()
     res_hist: list[float] = []
     inc_hist: list[float] = []
     tol = cfg.atol + cfg.rtol * f_norm
     fast = cache is not None and residual is not None
-    chord = fast and cache.lu is not None
+    if fast and full:
+        cache.clear()
+    chord = fast and not full and (cache.lu is not None or cache.cold_chord)
+    acc = _Anderson(cache.anderson if chord else 0)
+    best_u, best_res = None, np.inf
+    newton_step = False  # the last increment used a factorization made at its start
     for it in range(cfg.max_iter + 1):
         K = None
         try:
-            if chord:
+            if chord and cache.lu is not None:
                 r = residual(u, s)
             else:
                 r, K = evaluate(u, s)
         except StepFailure as exc:
-            return u, False, res_hist, inc_hist, f"inadmissible state: {exc}"
-        rf = r[free]
-        res = _norm(rf)
-        res_hist.append(res)
-        if not np.isfinite(res):
-            return u, False, res_hist, inc_hist, "non-finite residual"
-        inc_ok = (
-            it == 0
-            or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * _norm(u[free])
-            or res <= cfg.atol
-        )
-        if res <= tol and inc_ok:
-            return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
-        floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
-        if it >= 2 and inc_hist[-1] <= floor:
-            # The increment is at round-off: no further progress is possible (the
-            # residual floor of a finite-strain formulation is ~eps * mu * area).
-            if res <= 1e3 * tol + 1e-6 * res_hist[0]:
-                return u, True, res_hist, inc_hist, f"converged to round-off in {it} iteration(s)"
+            if chord and best_u is not None:
+                # an accelerated/chord step left the admissible set: refactorize at the
+                # best iterate (below) instead of failing the run
+                r, res = None, np.inf
+            else:
+                return u, False, res_hist, inc_hist, f"inadmissible state: {exc}"
+        if r is not None:
+            rf = r[free]
+            res = _norm(rf)
+            res_hist.append(res)
+            if not np.isfinite(res):
+                return u, False, res_hist, inc_hist, "non-finite residual"
+            inc_ok = (
+                it == 0
+                or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * _norm(u[free])
+                or res <= cfg.atol
+            )
+            if res <= tol and inc_ok:
+                return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
+            floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
+            if it >= 2 and inc_hist[-1] <= floor:
+                # The increment is at round-off: no further progress is possible (the
+                # residual floor of a finite-strain formulation is ~eps * mu * area).
+                if res <= 1e3 * tol + 1e-6 * res_hist[0]:
+                    return (
+                        u,
+                        True,
+                        res_hist,
+                        inc_hist,
+                        f"converged to round-off in {it} iteration(s)",
+                    )
         if it == cfg.max_iter:
             break
         try:
             if not fast:
                 du = spla.spsolve(K.tocsc(), -rf, permc_spec="MMD_AT_PLUS_A")
             else:
-                if chord and it >= 1 and res > tol and res > cache.rate * res_hist[-2]:
-                    # slow chord contraction: new tangent at the current iterate
-                    _, K = evaluate(u, s)
-                if K is not None:
+                if chord and K is None and it >= 1 and res > tol and _slow(res_hist, r, cache):
+                    # slow chord contraction: new tangent at the best iterate so far
+                    # (unless the last step was already a Newton step from it)
+                    if res > best_res and not newton_step:
+                        u = best_u.copy()
+                    r, K = evaluate(u, s)
+                    rf = r[free]
+                    acc.reset()
+                if res < best_res and r is not None:
+                    best_u, best_res = u.copy(), res
+                newton_step = K is not None
+                if newton_step:
                     cache.factor(K, u)
                 du = cache.solve(-rf)
+                if chord:
+                    du = acc.step(u[free], du)
         except StepFailure as exc:
             return u, False, res_hist, inc_hist, f"inadmissible state: {exc}"
         except RuntimeError as exc:  # singular factor
@@ -332,16 +441,16 @@ def newton_solve(
         return cache.factorizations - n_fact0 if cache is not None else 0
 
     def run(u_start: np.ndarray, s: float):
-        chord = cache is not None and cache.lu is not None
+        chord = cache is not None and (cache.lu is not None or cache.cold_chord)
         u_end, ok, res, inc, msg = _newton_run(
             evaluate, u_start, s, free, f_norm, config, length_scale, cache, residual
         )
         n_solves = len(inc)
         if not ok and chord:
-            # the stale factorization did not carry the run: full Newton from the same start
-            cache.clear()
+            # the chord run (stale factorization) did not make it: full Newton from the
+            # same start
             u_end, ok, res, inc, msg = _newton_run(
-                evaluate, u_start, s, free, f_norm, config, length_scale, cache, residual
+                evaluate, u_start, s, free, f_norm, config, length_scale, cache, residual, True
             )
             n_solves += len(inc)
         return u_end, ok, res, inc, msg, n_solves

@@ -27,7 +27,7 @@ import skfem
 
 from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
 from .errors import BoundaryError, DensityError, MaterialError, NewtonConvergenceError
-from .materials import Response, neo_hookean, saint_venant_kirchhoff
+from .materials import Response, neo_hookean, neo_hookean_stress, saint_venant_kirchhoff
 from .mesh import BONE_REGIONS, TaggedMesh
 from .newton import FactorCache, NewtonResult, StepFailure, newton_solve
 from .projection import NodalP1, p1_at_quadrature
@@ -132,7 +132,9 @@ class MechanicsSolver:
         if linear_solver not in LINEAR_SOLVERS:
             raise ValueError(f"linear_solver={linear_solver!r} is not one of {LINEAR_SOLVERS}")
         self.linear_solver = linear_solver
-        self.factor_cache = None if linear_solver == "plain" else FactorCache()
+        self.factor_cache = (
+            None if linear_solver == "plain" else FactorCache(cold_chord=linear_solver == "reuse")
+        )
         config = MechanicsConfig() if config is None else config
         self.tmesh, self.config = tmesh, config
         tmesh.validate()
@@ -199,6 +201,14 @@ class MechanicsSolver:
             el = np.flatnonzero(mask)
             if el.size:
                 self._groups.append((law, el, lam[el, None], mu[el, None]))
+        # mesh-only data of the residual kernel: t * dx * grad N, (6, 2, E, Q)
+        self._B = self.dN * (self.dx * self.thickness)
+        # per group: all elements (no gather/scatter) and the group's bone elements
+        bone_pos = np.full(n_el, -1, dtype=np.int64)
+        bone_pos[self.bone_elements] = np.arange(self.bone_elements.size)
+        self._group_all = [el.size == n_el for _, el, _, _ in self._groups]
+        self._group_bone = [bone_pos[el] for _, el, _, _ in self._groups]
+        self._w_cache: tuple[np.ndarray, np.ndarray, np.ndarray, list] | None = None
         self._n_bone = n_exp[self.bone_elements, None]
         self._lam_bone = lam[self.bone_elements, None]
         self._mu_bone = mu[self.bone_elements, None]
@@ -318,19 +328,51 @@ class MechanicsSolver:
         return u
 
     # ------------------------------------------------------------------ kernels
-    def _grad(self, u: np.ndarray) -> np.ndarray:
-        """Deformation gradient at quadrature points, (2, 2, E, Q)."""
-        ue = u[self.edofs].reshape(6, 2, -1)  # (s, a, E)
-        F = np.einsum("sae,sjeq->ajeq", ue, self.dN)
+    def _grad(self, u: np.ndarray, elements: np.ndarray | None = None) -> np.ndarray:
+        """Deformation gradient at quadrature points, (2, 2, E, Q) (or of ``elements``)."""
+        if elements is None:
+            ue = u[self.edofs].reshape(6, 2, -1)  # (s, a, E)
+            F = np.einsum("sae,sjeq->ajeq", ue, self.dN)
+        else:
+            ue = u[self.edofs[:, elements]].reshape(6, 2, -1)
+            F = np.einsum("sae,sjeq->ajeq", ue, self.dN[:, :, elements])
         F[0, 0] += 1.0
         F[1, 1] += 1.0
         return F
 
-    def _density_factor(self, rho: np.ndarray):
-        """Density factor w = (rho/rho*)^n at bone quadrature points and dw/drho, (Eb, Q)."""
+    def _density_cache(self, rho: np.ndarray):
+        """(rho, w, dw/drho, per-group weights), recomputed only when ``rho`` changes.
+
+        ``w = (rho/rho*)^n`` and ``dw/drho`` at bone quadrature points (Eb, Q); the
+        group weights are ``w`` on each material group's elements (None for a group
+        without bone). The cache is keyed on the values of ``rho`` (a copy is kept),
+        so a caller that modifies its array in place still gets fresh weights.
+        """
+        c = self._w_cache
+        if c is not None and c[0].shape == rho.shape and np.array_equal(c[0], rho):
+            return c
         rq = self.p1.to_quadrature(rho)
         w = (rq / self._rho_ref_bone) ** self._n_bone
-        return w, self._n_bone * w / rq
+        dw = self._n_bone * w / rq
+        gw = []
+        for pos, is_all in zip(self._group_bone, self._group_all, strict=True):
+            if is_all and self.bone_elements.size == pos.size:
+                gw.append(w)
+            elif np.all(pos < 0):
+                gw.append(None)
+            else:
+                g = np.ones((pos.size, self.n_qp))
+                g[pos >= 0] = w[pos[pos >= 0]]
+                gw.append(g)
+        for a in (w, dw, *[g for g in gw if g is not None]):
+            a.setflags(write=False)
+        self._w_cache = (np.array(rho, dtype=float, copy=True), w, dw, gw)
+        return self._w_cache
+
+    def _density_factor(self, rho: np.ndarray):
+        """Density factor w = (rho/rho*)^n at bone quadrature points and dw/drho, (Eb, Q)."""
+        _, w, dw, _ = self._density_cache(rho)
+        return w, dw
 
     def _responses(self, F: np.ndarray, tangent: bool = False) -> list[tuple[np.ndarray, Response]]:
         out = []
@@ -338,8 +380,37 @@ class MechanicsSolver:
             out.append((el, law(F[:, :, el], lam, mu, self.hypothesis, tangent=tangent)))
         return out
 
+    def _pk1(self, u: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """Density-weighted P (2, 2, E, Q) without the tangent (the residual kernel)."""
+        F = self._grad(u)
+        gw = self._density_cache(rho)[3] if self.bone_elements.size else [None] * len(self._groups)
+        P = None
+        bad = False
+        for (law, el, lam, mu), is_all, w in zip(self._groups, self._group_all, gw, strict=True):
+            Fg = F if is_all else F[:, :, el]
+            if law is neo_hookean:
+                Pg, ok = neo_hookean_stress(Fg, lam, mu, self.hypothesis, w)
+            else:
+                r = law(Fg, lam, mu, self.hypothesis, tangent=False)
+                ok = bool(np.all(r.J > 0.0) and np.all(np.isfinite(r.lambda3)))
+                Pg = r.P if w is None else r.P * w
+            bad = bad or not ok
+            if is_all:
+                P = Pg
+            else:
+                if P is None:
+                    P = np.empty_like(F)
+                P[:, :, el] = Pg
+        if bad:
+            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+        if not np.isfinite(np.sum(P)):
+            raise StepFailure("non-finite stress")
+        return P
+
     def _stress(self, u: np.ndarray, rho: np.ndarray, tangent: bool):
         """P (2,2,E,Q), A (2,2,2,2,E,Q) or None, with density weighting; checks J."""
+        if not tangent:
+            return self._pk1(u, rho), None
         F = self._grad(u)
         n_el = F.shape[2]
         P = np.empty((2, 2, n_el, self.n_qp))
@@ -364,7 +435,7 @@ class MechanicsSolver:
         return P, A
 
     def _assemble_vector(self, P: np.ndarray) -> np.ndarray:
-        re = np.einsum("sjeq,ajeq,eq->sae", self.dN, P, self.dx * self.thickness)
+        re = np.einsum("sjeq,ajeq->sae", self._B, P)
         return np.bincount(
             self.edofs.ravel(), weights=re.reshape(12, -1).ravel(), minlength=self.n_dofs
         )
@@ -456,7 +527,14 @@ class MechanicsSolver:
     def psi_quadrature(self, u: np.ndarray) -> np.ndarray:
         """Return the base energy psi_neo (MPa) at bone quadrature points, (Eb, Q)."""
         u = self._check_u(u)
-        return self._bone_response(self._grad(u)[:, :, self.bone_elements]).psi
+        be = self.bone_elements
+        F = self._grad(u) if be.size == self.tmesh.n_elements else self._grad(u, be)
+        _, ok, psi = neo_hookean_stress(
+            F, self._lam_bone, self._mu_bone, self.hypothesis, energy=True
+        )
+        if not ok:
+            raise ValueError("inadmissible displacement: J <= 0 at some bone quadrature point")
+        return psi
 
     def psi_nodal(self, u: np.ndarray) -> np.ndarray:
         """Nodal psi_neo (N,), MPa, by the lumped P1 L2 projection over bone elements."""

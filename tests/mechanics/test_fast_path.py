@@ -39,11 +39,18 @@ def test_reuse_matches_plain_over_a_sequence_of_loads_and_densities():
     assert len(b.newton.residual_norms) == len(b.newton.increment_norms) + 1
 
 
-def test_first_solve_is_full_newton_and_later_ones_reuse_the_factorization():
-    _, fast = _pair()
+def test_first_solve_factorizes_at_the_start_and_later_ones_reuse_the_factorization():
+    plain, fast = _pair()
     rho = nonuniform_density(fast)
     first = fast.solve(rho, 5.0, -60.0)
-    assert first.newton.factorizations == first.newton.iterations
+    assert first.newton.converged
+    # cold start: factorized at u0, then chord iterations (refactorized when slow)
+    assert 1 <= first.newton.factorizations < first.newton.iterations
+    ref = plain.solve(rho, 5.0, -60.0)
+    np.testing.assert_allclose(first.u, ref.u, rtol=0, atol=1e-8 * np.abs(ref.u).max())
+    newton = MechanicsSolver(fast.tmesh, fast.config, linear_solver="newton")
+    full = newton.solve(rho, 5.0, -60.0)
+    assert full.newton.factorizations == full.newton.iterations
     again = fast.solve(rho * 1.001, 5.0, -60.0, u0=first.u)
     assert again.newton.converged
     assert again.newton.factorizations == 0
@@ -80,3 +87,72 @@ def test_factor_anchor_reselects_the_same_factorization_bit_for_bit():
 def test_bad_linear_solver_is_named():
     with pytest.raises(ValueError, match="linear_solver"):
         MechanicsSolver(mixed_mesh(2, 1), MechanicsConfig(), linear_solver="fast")
+
+
+def test_anderson_and_plain_chord_reach_the_same_solution():
+    plain, fast = _pair()
+    _, chord = _pair()
+    chord.factor_cache.anderson = 0
+    rho = nonuniform_density(fast)
+    u_f = u_c = None
+    acc_iters = chord_iters = 0
+    for k, load in enumerate((3.0, 3.0, 3.0, 6.0)):
+        rho_k = rho * (1.0 + 0.1 * k) ** ((-1) ** k)  # density up and down by ~10-30 %
+        a = plain.solve(rho_k, load, -60.0)
+        b = fast.solve(rho_k, load, -60.0, u0=u_f)
+        c = chord.solve(rho_k, load, -60.0, u0=u_c)
+        assert b.newton.converged and c.newton.converged
+        u_f, u_c = b.u, c.u
+        scale = np.abs(a.u).max()
+        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-8 * scale)
+        np.testing.assert_allclose(c.u, a.u, rtol=0, atol=1e-8 * scale)
+        if k:
+            acc_iters += b.newton.iterations + 5 * b.newton.factorizations
+            chord_iters += c.newton.iterations + 5 * c.newton.factorizations
+    # acceleration does not cost more (a factorization counted as 5 chord iterations)
+    assert acc_iters <= chord_iters, (acc_iters, chord_iters)
+
+
+def test_density_cache_follows_the_density_values():
+    """The cached density factor is keyed on the values: a stale cache would fail this."""
+    _, fast = _pair()
+    rho = nonuniform_density(fast)
+    u = fast.solve(rho, 5.0, -60.0).u
+    r1 = fast.residual(u, rho, 5.0, -60.0)
+    rho2 = rho.copy()
+    rho2[: rho2.size // 2] *= 1.3
+    r2 = fast.residual(u, rho2, 5.0, -60.0)
+    # the same array object modified in place must not reuse the cached factor
+    rho_inplace = rho.copy()
+    fast.residual(u, rho_inplace, 5.0, -60.0)
+    rho_inplace[: rho_inplace.size // 2] *= 1.3
+    r3 = fast.residual(u, rho_inplace, 5.0, -60.0)
+    fresh = MechanicsSolver(fast.tmesh, fast.config)
+    np.testing.assert_array_equal(r2, fresh.residual(u, rho2, 5.0, -60.0))
+    np.testing.assert_array_equal(r3, r2)
+    assert np.abs(r2 - r1).max() > 1e-3 * np.abs(r1).max()
+    # and the solve sees the new density (the solution moves)
+    u2 = fast.solve(rho2, 5.0, -60.0, u0=u).u
+    u2_fresh = fresh.solve(rho2, 5.0, -60.0, u0=u).u
+    np.testing.assert_allclose(u2, u2_fresh, rtol=0, atol=1e-8 * np.abs(u2).max())
+
+
+def test_residual_kernel_matches_the_material_law():
+    """The fast residual kernel (no tangent) gives the stress of ``neo_hookean``/SVK."""
+    from mechanics.materials import neo_hookean
+
+    for hyp in ("plane_stress", "plane_strain"):
+        s = MechanicsSolver(mixed_mesh(8, 4), MechanicsConfig(thickness=1.0, hypothesis=hyp))
+        rho = nonuniform_density(s)
+        u = s.solve(rho, 8.0, -60.0).u
+        P_fast, _ = s._stress(u, rho, False)
+        P_ref, A = s._stress(u, rho, True)  # the tangent path evaluates the full laws
+        np.testing.assert_allclose(P_fast, P_ref, rtol=1e-12, atol=1e-12 * np.abs(P_ref).max())
+        be = s.bone_elements
+        F = s._grad(u)[:, :, be]
+        psi_ref = neo_hookean(F, s._lam_bone, s._mu_bone, hyp, tangent=False).psi
+        # psi = lam/2 ln J^2 + mu/2 (I1 - 3 - 2 ln J) cancels at small strain: the two
+        # evaluations (ln J2 + ln l3 against ln(J2 l3)) agree to round-off of its terms
+        np.testing.assert_allclose(
+            s.psi_quadrature(u), psi_ref, rtol=1e-8, atol=1e-9 * np.abs(psi_ref).max()
+        )

@@ -29,6 +29,7 @@ def test_newton_converges_quadratically(hypothesis):
             thickness=1.0,
             newton=NewtonConfig(rtol=1e-10, atol=0.0, inc_rtol=1e-10, max_substeps=0),
         ),
+        linear_solver="newton",  # full Newton (the default "reuse" does chord iterations)
     )
     rho = nonuniform_density(s)
     sol = s.solve(rho, 10.0, -60.0)  # bending of the cantilever, strains of several %
