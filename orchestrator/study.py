@@ -262,6 +262,9 @@ def _build_fmus(scenario: Any, femur: _Femur, fmu_dir: Path) -> None:
     fmu_dir.mkdir(parents=True, exist_ok=True)
     for p in paths.values():  # os.replace: a file is there complete or not at all
         Path(p).replace(fmu_dir / Path(p).name)
+    import shutil
+
+    shutil.rmtree(tmp, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- the run
