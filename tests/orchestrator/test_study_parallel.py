@@ -148,3 +148,31 @@ def test_jobs_must_be_positive(tmp_path, capsys, value):
     assert "--jobs" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--jobs"):
         run_study(_scenario(), out, jobs=int(value))
+
+
+def test_progress_bar_shows_every_running_femur(capsys):
+    from orchestrator.commands.run import _Bar
+    from orchestrator.study import ProgressEvent
+
+    def ev(unit, step, done):
+        return ProgressEvent(
+            unit=unit,
+            step=step,
+            n_steps=2,
+            t=0.05 * step,
+            iterations=7,
+            residual=1e-7,
+            done_before=done,
+            total=4,
+        )
+
+    bar = _Bar(quiet=False)
+    bar(ev("hf", 1, 1))
+    assert bar.bar.postfix.startswith("femur=hf")  # one unit: as with --jobs 1
+    bar(ev("fp", 1, 2))
+    assert bar.bar.postfix == "hf t=0.050 1/2 it=7 res=1.0e-07 | fp t=0.050 1/2 it=7 res=1.0e-07"
+    bar(ev("hf", 2, 3))  # hf finished: shown once more, then dropped
+    assert "hf t=0.100 2/2" in bar.bar.postfix and "fp t=0.050" in bar.bar.postfix
+    bar(ev("fp", 2, 4))
+    assert bar.bar.postfix.startswith("femur=fp") and bar.bar.n == 4
+    bar.close()
