@@ -223,6 +223,20 @@ def _zones_growth(out: Path, rows: list[dict], scenario: Any) -> Path:
     return path
 
 
+def _bone_cells(m) -> np.ndarray:
+    """Cells of the bone regions of a VTU.
+
+    A region is implant if any of its cells has a vertex without density (implant
+    nodes carry NaN density).
+    """
+    tri = m.cells_dict["triangle"]
+    region = np.asarray(m.cell_data["region"][0])
+    implant_cell = ~np.all(np.isfinite(m.point_data["density"][tri]), axis=1)
+    implant = np.unique(region[implant_cell])
+    bone = ~np.isin(region, implant)
+    return bone if bone.any() else np.ones(len(tri), dtype=bool)
+
+
 def _walking_peak(out: Path, variants: list[str], activity: str = "walking") -> Path | None:
     import json
 
@@ -239,15 +253,23 @@ def _walking_peak(out: Path, variants: list[str], activity: str = "walking") -> 
         maps.append((v, t, _read_vtu(p)))
     if not maps:
         return None
-    vmax = max(float(np.max(m.cell_data["von_mises"][0])) for _, _, m in maps)
+    # colour scale of the bone (the implant peaks, about 3 times higher at the stem
+    # shoulder, would leave the bone in one colour); the implant saturates above it
+    vmax = max(float(np.max(m.cell_data["von_mises"][0][_bone_cells(m)])) for _, _, m in maps)
+    vtop = max(float(np.max(m.cell_data["von_mises"][0])) for _, _, m in maps)
     fig, axes = plt.subplots(1, len(maps), figsize=(2.8 * len(maps) + 0.8, 5.5), squeeze=False)
+    fig.subplots_adjust(top=0.86)
     im = None
     for ax, (v, t, m) in zip(axes[0], maps, strict=True):
         im = _map(ax, m, m.cell_data["von_mises"][0], point=False, vmin=0.0, vmax=vmax, cmap="jet")
         ax.set_title(f"{v.upper()}, t = {t:.2f} s", fontsize=9)
-    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, pad=0.02)
+    extend = "max" if vtop > vmax * (1 + 1e-9) else "neither"
+    cb = fig.colorbar(im, ax=axes.ravel().tolist(), shrink=0.6, pad=0.02, extend=extend)
     cb.set_label("von Mises stress (MPa)")
-    fig.suptitle(f"Von Mises stress at the {activity} peak", fontsize=10)
+    title = f"Von Mises stress at the {activity} peak"
+    if extend == "max":
+        title += f"\n(scale of the bone; implant up to {vtop:.0f} MPa)"
+    fig.suptitle(title, fontsize=10)
     path = out / "figures" / "von_mises_walking_peak.png"
     _save(fig, path)
     return path
