@@ -258,12 +258,6 @@ class Mechanics(VectorSlave):
                 self._flush_outputs()
         return VectorSlave.get_real.__wrapped__(self, vrs)
 
-    @guarded()
-    def _get_fmu_state(self):
-        """The state, with every output of the last step computed."""
-        self._flush_outputs()
-        return VectorSlave._get_fmu_state.__wrapped__(self)
-
     def on_exit_initialization(self) -> None:
         """Build the solver from the parameters and solve for the initial inputs."""
         self._ensure_solver()
@@ -308,6 +302,10 @@ class Mechanics(VectorSlave):
             else {"u": np.zeros(0), "rho": np.zeros(0)}
         )
         state["factor.u"], state["factor.rho"] = anchor["u"], anchor["rho"]
+        # on-demand outputs not computed yet: the state keeps the density they are
+        # computed with (with ``u``), not the outputs (a state is taken at every macro
+        # step; the post-processing costs about a quarter of a chord solve)
+        state["pending.rho"] = np.zeros(0) if self._pending is None else self._pending[1]
         return state
 
     def restore_extra_state(self, state) -> None:
@@ -324,7 +322,8 @@ class Mechanics(VectorSlave):
         """
         u = np.asarray(state["u"], dtype=float)
         self.u = u.copy() if u.size else None
-        self._pending = None  # a state holds every output computed
+        pending = np.asarray(state.get("pending.rho", np.zeros(0)), dtype=float)
+        self._pending = None
         if self.mode not in ("step", "terminated"):
             self._latest = None
             return
@@ -336,6 +335,13 @@ class Mechanics(VectorSlave):
         fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
         if fu.size and fu.shape != (n_dofs,):
             raise FmuError(f"state factorization anchor has {fu.size} dofs, the model {n_dofs}")
+        if pending.size:
+            if self.u is None or pending.shape != (self.n_nodes,):
+                raise FmuError(
+                    f"state pending density has {pending.size} values, not {self.n_nodes}"
+                )
+            # the state's outputs other than psi are computed when read, as after a step
+            self._pending = (self.u.copy(), pending.copy())
         keep_latest = (
             self.warm_start_latest
             and self._latest is not None

@@ -220,3 +220,34 @@ def test_latest_coupled_run_equals_in_process_latest(built):
     np.testing.assert_allclose(
         rf.final["psi"], ri.final["psi"], rtol=0, atol=1e-7 * np.max(ri.final["psi"])
     )
+
+
+# ---------------------------------------------------------------- cheap states
+def test_state_defers_the_post_processing_and_restores_it(open_fmu):
+    """getFMUstate does not compute the on-demand outputs; a restore computes them on read."""
+    zone = ["zone1.von_mises", "zone3.strain", "head_displacement.y", "max_von_mises"]
+    a = open_fmu("Mechanics", "a")
+    n = len(a.array_vrs("rho"))
+    init_mechanics(a, LATEST, rho=rho_field(n), load=700.0)
+    a.set(load=1600.0)
+    a.slave.doStep(0.0, 0.05)
+    state = a.slave.getFMUstate()
+    data = bytes(a.slave.serializeFMUstate(state))
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        assert np.array_equal(z["pending.rho"], rho_field(n))  # outputs not computed yet
+    a.set(load=300.0)
+    a.set_array("rho", rho_field(n, 0.7))  # after the step: not the outputs' density
+    want = a.get(zone)  # computed now, with the step's density
+    a.slave.doStep(0.05, 0.05)
+    assert not np.array_equal(a.get(zone), want)
+    a.slave.setFMUstate(state)
+    assert np.array_equal(a.get(zone), want)
+    fresh = open_fmu("Mechanics", "fresh")
+    fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(data))
+    assert np.array_equal(fresh.get(zone), want)
+    # a state taken after the outputs were read carries them, nothing pending
+    again = a.slave.getFMUstate()
+    with np.load(io.BytesIO(bytes(a.slave.serializeFMUstate(again))), allow_pickle=False) as z:
+        assert z["pending.rho"].size == 0
+    a.slave.freeFMUstate(again)
+    a.slave.freeFMUstate(state)
