@@ -124,6 +124,15 @@ class NewtonConfig:
     max_substeps
         Maximum number of step halvings when a load step fails (non-finite
         residual, J <= 0, singular tangent or no convergence); 0 disables substepping.
+    forcing
+        Inexact solves inside a coupling loop (0, the default, disables): a run is
+        also converged when ``||r_free|| <= forcing * ||r_0||`` and the last
+        increment ``<= forcing * ||u - u_0||``, with ``r_0`` and ``u_0`` the residual
+        and the displacement at the initial guess. Warm-started from the previous
+        coupling iterate, ``r_0`` is proportional to the change of the density, so
+        the error of each solve is ``forcing`` times that change and tightens as the
+        coupling converges (an inexact Newton forcing term). Not for stand-alone
+        solves: a cold solve is then only accurate to ``forcing``.
     """
 
     rtol: float = 1e-8
@@ -132,12 +141,15 @@ class NewtonConfig:
     inc_atol: float = 1e-12
     max_iter: int = 25
     max_substeps: int = 8
+    forcing: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("rtol", "atol", "inc_rtol", "inc_atol"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ConfigError(f"NewtonConfig.{name} must be finite and >= 0, got {v!r}")
+        if not (math.isfinite(self.forcing) and 0.0 <= self.forcing < 1.0):
+            raise ConfigError(f"NewtonConfig.forcing must be in [0, 1), got {self.forcing!r}")
         if self.max_iter < 1:
             raise ConfigError(f"NewtonConfig.max_iter must be >= 1, got {self.max_iter!r}")
         if self.max_substeps < 0:

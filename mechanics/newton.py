@@ -13,12 +13,19 @@ pivots preferred: the tangent of a hyperelastic body under dead loads is
 symmetric), about 20 times faster at ~120k dofs than with partial pivoting, and
 the factorization is kept between Newton iterations and between solves:
 
-- a run that starts without a factorization is full Newton (a new tangent and
-  factorization every iteration, quadratic convergence);
-- a run that starts with one does modified Newton (chord) iterations with it,
-  computing only residuals, and refactorizes at the current iterate when an
-  iteration reduces the residual by less than ``cache.rate``;
+- a run that starts without a factorization factorizes at its initial guess
+  (``cache.cold_chord``; otherwise full Newton, a new factorization every iteration);
+- a run with a factorization does modified Newton (chord) iterations with it,
+  computing only residuals, accelerated by Anderson mixing of depth
+  ``cache.anderson`` (GMRES-like in the linear limit, preconditioned by the kept
+  factorization); it refactorizes at the best iterate so far when the residual
+  grows, or when two iterations reduced it by less than ``cache.rate**2`` and the
+  tolerance is more than ``cache.max_chord`` iterations away at that rate
+  (``_slow``);
 - a chord run that fails is repeated as full Newton before load substepping.
+
+With ``NewtonConfig.forcing > 0`` a run also stops when the residual fell below
+``forcing`` times its initial value (inexact solves inside a coupling loop).
 
 Converged results agree with the plain path within the Newton tolerance; the
 result reports iterations (linear solves) and residuals as before, and the
@@ -100,6 +107,21 @@ class FactorCache:
         SuperLU ``diag_pivot_thresh`` (0: always the diagonal pivot).
     keep
         Number of factorizations kept (memory: about 12 bytes per LU nonzero each).
+    anderson
+        Depth of the Anderson acceleration of the chord iterations (0: plain chord
+        iterations, refactorized by the ``rate`` test alone).
+    cold_chord
+        A solve without a kept factorization factorizes once at its initial guess
+        and continues with chord iterations (False: full Newton, a factorization
+        per iteration, until the first solve converged).
+    max_chord
+        With acceleration, refactorize on slow contraction only when reaching the
+        tolerance at the observed rate would take more than this many further
+        chord iterations (a factorization plus tangent costs about 20 chord
+        iterations at 17k-124k dofs).
+    growth
+        With acceleration, a first chord step that increases the residual by less
+        than this factor is left to Anderson's second step instead of refactorizing.
 
     Attributes
     ----------
@@ -118,6 +140,8 @@ class FactorCache:
         keep: int = 4,
         anderson: int = 5,
         cold_chord: bool = True,
+        max_chord: float = 10.0,
+        growth: float = 10.0,
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -127,7 +151,8 @@ class FactorCache:
             raise ValueError(f"FactorCache anderson={anderson!r} must be >= 0")
         self.rate = float(rate)
         self.anderson = int(anderson)
-        self.window = 2
+        self.max_chord = float(max_chord)
+        self.growth = float(growth)
         self.cold_chord = bool(cold_chord)
         self.pivot_threshold = float(pivot_threshold)
         self.keep = int(keep)
@@ -260,22 +285,34 @@ class _Anderson:
         return out
 
 
-def _slow(res_hist: list[float], r: np.ndarray | None, cache: FactorCache) -> bool:
+def _slow(res_hist: list[float], r: np.ndarray | None, cache: FactorCache, target: float) -> bool:
     """Refactorization test of a chord run at the latest residual ``res_hist[-1]``.
 
     Refactorize if the last step was inadmissible (``r`` None) or increased the
-    residual, or (with acceleration) if the last two steps together reduced it by
-    less than ``rate**2`` (the first step of an accelerated run is a plain chord
-    step; Anderson needs a second one to act); without acceleration, if the last
-    step reduced it by less than ``rate``.
+    residual. Otherwise, without acceleration, if the last step reduced the
+    residual by less than ``rate``; with acceleration (its first step is a plain
+    chord step, Anderson needs a second one to act), if the last two steps
+    together reduced it by less than ``rate**2`` *and*, at the rate of those two
+    steps, reaching ``target`` would take more than ``cache.max_chord`` further
+    iterations (a chord iteration is a residual and a triangular solve, a
+    refactorization costs a tangent assembly and a factorization).
     """
-    if r is None or res_hist[-1] > res_hist[-2]:
+    if r is None:
         return True
-    if cache.anderson == 0 or cache.window == 1:
+    if res_hist[-1] > res_hist[-2]:
+        # growth; after the first (plain chord) step, Anderson may still recover
+        return not (
+            cache.anderson and len(res_hist) == 2 and res_hist[-1] < cache.growth * res_hist[0]
+        )
+    if cache.anderson == 0:
         return res_hist[-1] > cache.rate * res_hist[-2]
-    k = len(res_hist)
-    # steps since the last refactorization are counted through the history length
-    return k >= 3 and res_hist[-1] > cache.rate**2 * res_hist[-3]
+    if len(res_hist) < 3 or res_hist[-1] <= cache.rate**2 * res_hist[-3]:
+        return False
+    q = np.sqrt(res_hist[-1] / res_hist[-3])
+    if q >= 1.0:
+        return True
+    remaining = np.log(res_hist[-1] / target) / -np.log(q)
+    return bool(remaining > cache.max_chord)
 
 
 def _newton_run(
@@ -299,6 +336,7 @@ def _newton_run(
     ``cold_chord=False``). See the module docstring.
     """
     u = u.copy()
+    u_start_free = u[free].copy() if cfg.forcing > 0.0 else None
     res_hist: list[float] = []
     inc_hist: list[float] = []
     tol = cfg.atol + cfg.rtol * f_norm
@@ -336,6 +374,13 @@ def _newton_run(
             )
             if res <= tol and inc_ok:
                 return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
+            if (
+                cfg.forcing > 0.0
+                and it >= 1
+                and res <= cfg.forcing * res_hist[0]
+                and inc_hist[-1] <= cfg.forcing * _norm(u[free] - u_start_free)
+            ):
+                return u, True, res_hist, inc_hist, f"converged (forcing) in {it} iteration(s)"
             floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
             if it >= 2 and inc_hist[-1] <= floor:
                 # The increment is at round-off: no further progress is possible (the
@@ -354,7 +399,13 @@ def _newton_run(
             if not fast:
                 du = spla.spsolve(K.tocsc(), -rf, permc_spec="MMD_AT_PLUS_A")
             else:
-                if chord and K is None and it >= 1 and res > tol and _slow(res_hist, r, cache):
+                if (
+                    chord
+                    and K is None
+                    and it >= 1
+                    and res > tol
+                    and _slow(res_hist, r, cache, max(tol, cfg.forcing * res_hist[0]))
+                ):
                     # slow chord contraction: new tangent at the best iterate so far
                     # (unless the last step was already a Newton step from it)
                     if res > best_res and not newton_step:

@@ -156,3 +156,50 @@ def test_residual_kernel_matches_the_material_law():
         np.testing.assert_allclose(
             s.psi_quadrature(u), psi_ref, rtol=1e-8, atol=1e-9 * np.abs(psi_ref).max()
         )
+
+
+def test_forcing_stops_at_a_fraction_of_the_initial_residual_and_tightens():
+    """Inexact solves (NewtonConfig.forcing): error ~ forcing x the change; plain-accurate at 0."""
+    plain, _ = _pair()
+    mesh = plain.tmesh
+    inexact = MechanicsSolver(
+        mesh,
+        MechanicsConfig(thickness=1.0, newton=NewtonConfig(rtol=1e-10, atol=0.0, forcing=1e-2)),
+    )
+    rho = nonuniform_density(plain)
+    u = inexact.solve(rho, 5.0, -60.0).u
+    # a sequence of shrinking density changes, as in a converging coupling loop
+    for k, step in enumerate((0.1, 0.01, 1e-3, 1e-4)):
+        rho_k = rho * (1.0 + step * (-1) ** k)
+        u_prev = u
+        b = inexact.solve(rho_k, 5.0, -60.0, u0=u_prev)
+        a = plain.solve(rho_k, 5.0, -60.0)
+        res = b.newton.residual_norms
+        assert b.newton.converged and res[-1] <= 1e-2 * res[0]
+        change = np.abs(a.u - u_prev).max()
+        # the error is a small fraction of this solve's change of the solution
+        assert np.abs(b.u - a.u).max() <= 0.05 * change, (k, np.abs(b.u - a.u).max(), change)
+        u = b.u
+    with pytest.raises(ValueError, match="forcing"):
+        NewtonConfig(forcing=1.0)
+
+
+def test_max_chord_trades_factorizations_for_chord_iterations():
+    plain, _ = _pair()
+    rho = nonuniform_density(plain)
+    counts = {}
+    for mc in (0.0, 50.0):
+        _, s = _pair()
+        s.factor_cache.max_chord = mc
+        u = s.solve(rho, 5.0, -60.0).u
+        n_f = n_i = 0
+        for k in range(4):
+            rho_k = rho * (1.0 + 0.25 * (k + 1))
+            sol = s.solve(rho_k, 5.0, -60.0, u0=u)
+            ref = plain.solve(rho_k, 5.0, -60.0)
+            np.testing.assert_allclose(sol.u, ref.u, rtol=0, atol=1e-8 * np.abs(ref.u).max())
+            u = sol.u
+            n_f += sol.newton.factorizations
+            n_i += sol.newton.iterations
+        counts[mc] = (n_f, n_i)
+    assert counts[50.0][0] < counts[0.0][0], counts
