@@ -355,6 +355,7 @@ class FMUParticipant:
         self._out_vr = {f: self._lookup(vrs, b) for f, b in outputs.items()}
         self._extra_vr = {f: self._lookup(vrs, b) for f, b in (extra_outputs or {}).items()}
         self._byname = {v.name: v for v in self.md.modelVariables}
+        self._c_vrs: dict[int, Any] = {}
         self.step_inputs = step_inputs
         self._unzipdir = fmpy.extract(self.path)
         cs = self.md.coSimulation
@@ -407,9 +408,39 @@ class FMUParticipant:
             else:
                 self._call("setString", vr, [str(value)])
 
+    def _vr_array(self, vr: np.ndarray) -> Any:
+        """Return the C array of ``vr``, made once (fmpy's getReal makes one per call)."""
+        entry = self._c_vrs.get(id(vr))
+        if entry is None or entry[0] is not vr:
+            from fmpy.fmi2 import fmi2ValueReference
+
+            entry = self._c_vrs[id(vr)] = (vr, (fmi2ValueReference * vr.size)(*vr.tolist()))
+        return entry[1]
+
+    def _get_reals(self, vr: np.ndarray) -> np.ndarray:
+        """``fmi2GetReal`` straight into a numpy buffer (same call as fmpy's getReal)."""
+        import ctypes
+
+        from fmpy.fmi2 import fmi2Real
+
+        out = np.empty(vr.size)
+        ptr = out.ctypes.data_as(ctypes.POINTER(fmi2Real))
+        self._call("fmi2GetReal", self.fmu.component, self._vr_array(vr), vr.size, ptr)
+        return out
+
+    def _set_reals(self, vr: np.ndarray, values: np.ndarray) -> None:
+        """``fmi2SetReal`` from a numpy buffer (same call as fmpy's setReal)."""
+        import ctypes
+
+        from fmpy.fmi2 import fmi2Real
+
+        a = np.ascontiguousarray(values, dtype=np.float64)
+        ptr = a.ctypes.data_as(ctypes.POINTER(fmi2Real))
+        self._call("fmi2SetReal", self.fmu.component, self._vr_array(vr), vr.size, ptr)
+
     def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
         for f, vr in self._in_vr.items():
-            self._call("setReal", vr, _vec(values, f, vr.size, self.name))
+            self._set_reals(vr, _vec(values, f, vr.size, self.name))
 
     def do_step(self, t: float, H: float) -> None:  # noqa: D102
         if self.step_inputs is not None:
@@ -424,7 +455,7 @@ class FMUParticipant:
     def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
         out = {}
         for f, vr in {**self._out_vr, **self._extra_vr}.items():
-            out[f] = np.asarray(self._call("getReal", vr), dtype=float)
+            out[f] = self._get_reals(vr)
         return out
 
     def save_state(self) -> Any:  # noqa: D102

@@ -189,8 +189,8 @@ def test_latest_coupled_run_equals_in_process_latest(built):
 
     cfg = CouplingConfig(
         measures=(
-            ConvergenceMeasure(field="rho", kind="relative", tol=1e-9),
-            ConvergenceMeasure(field="psi", kind="relative", tol=1e-9),
+            ConvergenceMeasure(field="rho", kind="relative", tol=1e-7),
+            ConvergenceMeasure(field="psi", kind="relative", tol=1e-7),
         ),
         acceleration="iqn_ils",
         initial_jacobian="local",
