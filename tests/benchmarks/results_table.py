@@ -9,7 +9,9 @@ so the table can be regenerated from any pair of runs::
     python tests/benchmarks/results_table.py --ex1 /work/runs/ex1 --ex2 /work/runs/ex2
 
 ``--ex2`` takes one or more directories (e.g. HF and FP run separately with
-``--set 'variants=["hf"]'``); their femurs are merged. Either option may be left out.
+``--set 'variants=["hf"]'``); their femurs are merged (a femur in a later directory
+replaces the same femur of an earlier one, so ``--ex2 BASE FP_VARIANT`` compares a
+modified FP with the base HF). Either option may be left out.
 Quantities that need a femur the runs do not have are printed as ``n/a``.
 """
 
@@ -49,12 +51,13 @@ class Growth:
             for femur in femurs:
                 self.units[femur] = s["units"][femur]
                 self.run_time[femur] = s.get("run_time_s", float("nan")) / len(femurs)
-            for r in read_csv(d / "zones.csv"):
-                if r["activity"] == "growth":
-                    self.rows.setdefault(r["femur"], []).append(r)
-            for r in read_csv(d / "coupling.csv"):
-                if r["activity"] == "growth":
-                    self.coupling.setdefault(r["femur"], []).append(r)
+            # a femur found in a later directory replaces the same femur of an earlier one
+            for target, name in ((self.rows, "zones.csv"), (self.coupling, "coupling.csv")):
+                got: dict[str, list[dict]] = {}
+                for r in read_csv(d / name):
+                    if r["activity"] == "growth":
+                        got.setdefault(r["femur"], []).append(r)
+                target.update(got)
             self.status = s.get("status")
         self.psi_ref = float(self.scenario.get("biology", {}).get("psi_ref", 0.01))
 
