@@ -164,7 +164,10 @@ class IQNILS(Acceleration):
     omega
         Relaxation of the first iteration of a step (when no columns exist).
     reuse
-        Number of past macro steps whose columns are kept (0: none).
+        Number of past macro steps whose columns are kept (0: none). If the
+        residual grows above the step's best while such columns are in the
+        model, they are dropped (they describe the past steps, not this one)
+        and the step restarts from its best iterate, as with ``reuse = 0``.
     filter_eps
         QR filter threshold (relative), in (0, 1).
     max_columns
@@ -189,6 +192,10 @@ class IQNILS(Acceleration):
         self.n_columns = 0
         #: number of columns dropped by the filter in the last update
         self.n_filtered = 0
+        #: how often the reused columns were dropped because the residual grew
+        self.n_dropped_reuse = 0
+        #: (residual norm, (x, r, x~) scaled) of the best iterate of this step
+        self._best: tuple[float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
         #: entry-wise ``-J0^-1`` of an initial diagonal Jacobian ``J0`` of the
         #: residual (None: ``J0 = -I``, plain IQN-ILS); set by the master
         self.gain: np.ndarray | None = None
@@ -198,6 +205,7 @@ class IQNILS(Acceleration):
         self._V, self._W = [], []
         self._r_prev = None
         self._xt_prev = None
+        self._best = None
 
     def end_step(self, converged: bool = True) -> None:  # noqa: D102
         if self.reuse > 0 and self._V:
@@ -248,6 +256,22 @@ class IQNILS(Acceleration):
             self._W.insert(0, xt - self._xt_prev)
         self._r_prev = r
         self._xt_prev = xt
+        rn = float(np.linalg.norm(r))
+        base = (x_in / s, r, xt)  # the iterate the update starts from
+        if self._old and self._best is not None and rn > self._best[0]:
+            # the residual grew with columns of past steps in the model: they do not
+            # describe this step (e.g. the second step of a run, after the load ramp).
+            # Drop them and restart from the best iterate of the step, without the
+            # columns to the rejected iterate (far off, where bounds switch: a poor
+            # secant): from there on the step runs as with reuse = 0.
+            self._old = []
+            self._V, self._W = [], []
+            self.n_dropped_reuse += 1
+            base = self._best[1]
+            self._r_prev, self._xt_prev = base[1], base[2]
+        elif self._best is None or rn <= self._best[0]:
+            self._best = (rn, base)
+        xb, rb, xtb = base
         V, W = self._columns()
         g = self.gain
         if not V:
@@ -255,10 +279,10 @@ class IQNILS(Acceleration):
             self.n_filtered = 0
             if g is not None:
                 self.omega = float("nan")
-                return x_in + g * (x_out - x_in)
+                return (xb + g * rb) * s
             self.omega = self._omega0
-            return x_in + self._omega0 * (x_out - x_in)
-        alpha, keep = _filtered_least_squares(np.column_stack(V), -r, self.filter_eps)
+            return (xb + self._omega0 * rb) * s
+        alpha, keep = _filtered_least_squares(np.column_stack(V), -rb, self.filter_eps)
         self.n_columns = int(keep.size)
         self.n_filtered = len(V) - int(keep.size)
         # drop filtered columns from this step's history as preCICE does
@@ -273,8 +297,8 @@ class IQNILS(Acceleration):
             # multi-secant inverse Jacobian with initial guess J0^-1:
             # dx = -J0^-1 (r + V alpha) + (W - V) alpha
             Vm = np.column_stack([V[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
-            return (x_in / s + g * (r + Vm @ alpha) + (Wm - Vm) @ alpha) * s
-        return (xt + Wm @ alpha) * s
+            return (xb + g * (rb + Vm @ alpha) + (Wm - Vm) @ alpha) * s
+        return (xtb + Wm @ alpha) * s
 
 
 def _filtered_least_squares(

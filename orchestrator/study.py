@@ -27,12 +27,12 @@ of that femur wait for them. A worker blocked on an acknowledgement exits when t
 is gone (broken pipe), and a watchdog thread ends it within a second if the parent dies
 (SIGKILL) while it computes.
 
-Same result after a resume: the participants are restored bit for bit and the master
-restarts on the same time grid, so an interrupted and resumed run repeats the
-uninterrupted one exactly when the coupling carries nothing from one step to the next
-(IQN-ILS with ``reuse = 0``, constant relaxation, none). With IQN-ILS ``reuse > 0`` or
-Aitken, the master's memory of past steps is not part of the checkpoint (the master has no
-state hook yet), so the resumed run restarts it empty and agrees to the coupling tolerance.
+Same result after a resume: the participants are restored bit for bit from their
+serialized states, and the checkpoint also holds the coupling master's memory of past
+steps (``StepRecord.master_state``: IQN-ILS columns kept for ``reuse > 0``, the Aitken
+factor, the extrapolation history), which the resumed master starts from. The resumed run
+therefore repeats the uninterrupted one, up to round-off in the time grid (the resumed grid
+is ``t_k + j dt`` instead of ``(k + j) dt``).
 """
 
 from __future__ import annotations
@@ -340,6 +340,7 @@ class _Run:
             "u_post": d["u_post"],
             "elapsed": float(d["elapsed"]),
             "extra": str(d["extra"]),
+            "master": {k[len("master:") :]: v for k, v in d.items() if k.startswith("master:")},
         }
 
     def ckpt_meta(self, unit: str) -> dict | None:
@@ -355,7 +356,7 @@ class _Run:
                 "extra": str(z["extra"]),
             }
 
-    def save_ckpt(self, unit, step, t, done, rho, psi, mech, bio, u_post) -> None:
+    def save_ckpt(self, unit, step, t, done, rho, psi, mech, bio, u_post, master=None) -> None:
         import json
 
         buf = io.BytesIO()
@@ -371,6 +372,8 @@ class _Run:
             u_post=np.zeros(0) if u_post is None else np.asarray(u_post, dtype=float),
             elapsed=np.float64(self.elapsed()),
             extra=np.str_(json.dumps(self.extra.get(unit, {}))),
+            # the coupling master's memory of past steps (IQN-ILS reuse columns, ...)
+            **{f"master:{k}": np.asarray(v) for k, v in (master or {}).items()},
         )
         atomic_write_bytes(self.ckpt_path(unit), buf.getvalue())
         self.n_checkpoints += 1
@@ -659,7 +662,18 @@ class _Run:
                         self.extra[unit] = _density_profile(femur, rho)
                 state["step"] = k
                 self.flush()
-                self.save_ckpt(unit, k, t, k == self.n_steps, rho, psi, mech, bio, state["u_post"])
+                self.save_ckpt(
+                    unit,
+                    k,
+                    t,
+                    k == self.n_steps,
+                    rho,
+                    psi,
+                    mech,
+                    bio,
+                    state["u_post"],
+                    master=rec.master_state,
+                )
                 self.emit(femur.variant, k, t, rec.iterations, rec.residual_norms[-1])
                 self.maybe_fail()
                 self.maybe_fail_unit(unit, k)
@@ -673,6 +687,7 @@ class _Run:
                 psi0=psi,
                 rho_ref=float(sc.biology.rho_ref),
                 progress=on_step,
+                master_state=ck["master"] if ck is not None else None,
             )
         finally:
             mech.terminate()
@@ -882,8 +897,8 @@ class _WorkerRun(_Run):
     def elapsed(self) -> float:
         return self._elapsed
 
-    def save_ckpt(self, unit, step, t, done, rho, psi, mech, bio, u_post) -> None:
-        super().save_ckpt(unit, step, t, done, rho, psi, mech, bio, u_post)
+    def save_ckpt(self, unit, step, t, done, rho, psi, mech, bio, u_post, master=None) -> None:
+        super().save_ckpt(unit, step, t, done, rho, psi, mech, bio, u_post, master=master)
         _send(self.conn, ("ckpt", unit))
 
     def emit(self, unit, step, t, iterations, residual) -> None:

@@ -148,3 +148,38 @@ def test_bad_master_state_is_a_clear_error():
     ait = AitkenRelaxation(0.5)
     with pytest.raises(ValueError, match="aitken.omega"):
         ait.set_state({"aitken.omega": np.array(np.nan)})
+
+
+def test_reused_columns_that_make_the_residual_grow_are_dropped():
+    """Columns of a past step with another Jacobian: the step restarts as with reuse = 0."""
+    rng = np.random.default_rng(1)
+    n = 8
+    M1 = 0.9 * np.diag(rng.uniform(-1, 1, n))
+    b1 = rng.random(n)
+    M2, b2 = -0.9 * M1, 5 * rng.random(n)  # the next step's map: opposite slopes
+    acc = IQNILS(0.5, reuse=2)
+    acc.set_scaling(np.ones(n))
+    acc.start_step()
+    x = np.zeros(n)
+    for _ in range(30):
+        xo = M1 @ x + b1
+        if np.linalg.norm(xo - x) < 1e-12:
+            break
+        x = acc.update(x, xo)
+    acc.end_step()
+    acc.start_step()
+    x0 = x.copy()
+    r0 = np.linalg.norm(M2 @ x0 + b2 - x0)
+    x1 = acc.update(x0, M2 @ x0 + b2)  # uses the old step's columns
+    r1 = np.linalg.norm(M2 @ x1 + b2 - x1)
+    assert r1 > r0  # the old columns mislead here (the premise of the test)
+    x2 = acc.update(x1, M2 @ x1 + b2)
+    assert acc.n_dropped_reuse == 1 and acc._old == []
+    # restart from the best iterate with no columns: the plain first step from x0
+    np.testing.assert_allclose(x2, x0 + 0.5 * (M2 @ x0 + b2 - x0), rtol=0, atol=1e-14)
+    # and from there it converges (a linear map: within n + 2 more iterations)
+    x = x2
+    for _ in range(n + 2):
+        xo = M2 @ x + b2
+        x = acc.update(x, xo)
+    np.testing.assert_allclose(x, np.linalg.solve(np.eye(n) - M2, b2), rtol=1e-9)
