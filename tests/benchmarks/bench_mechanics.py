@@ -13,6 +13,16 @@ plane stress, clamped left side, 2000 N on the right side in -y):
 and prints assembly time / factorization time (aim: <= 0.5).
 
 Run: ``python tests/benchmarks/bench_mechanics.py [--nx 200 --ny 75]``.
+
+``--coupled SIZE`` instead runs example 2 (HF, in process, ``--steps`` macro steps,
+``coupling.max_iterations=100``, ``--set key=value`` scenario overrides such as
+``mechanics.newton.forcing=1e-2``) and prints, per coupling iteration, the counts of
+factorizations, tangents, triangular solves, residuals and psi projections, the unit
+cost of each (minimum of repeats, measured at the end of the same run) and the
+modeled mechanics cost in factorizations; the counts do not depend on the machine
+load, the wall time does::
+
+    python tests/benchmarks/bench_mechanics.py --coupled paper --steps 2
 """
 
 from __future__ import annotations
@@ -40,12 +50,115 @@ def best_of(fn, repeat):
     return min(times), out
 
 
+def coupled_counts(size: str, steps: int, overrides: list[str]) -> None:
+    """Counts and modeled cost per coupling iteration of example 2 (HF, in process)."""
+    from dataclasses import replace
+
+    import scipy.sparse as sp
+
+    from mechanics import newton
+    from mechanics.activities import load_at
+    from mechanics.geometry import load_geometry
+    from orchestrator.coupling import TimeConfig, run_coupled
+    from orchestrator.participants import BiologyParticipant, MechanicsParticipant
+    from orchestrator.scenario import load_scenario
+
+    sc = load_scenario(
+        "example2", [f"geometry.size={size}", "coupling.max_iterations=100", *overrides]
+    )
+    sv = replace(sc, geometry=replace(sc.geometry, variant="hf"))
+    s = MechanicsSolver(load_geometry(sv.geometry), sv.mechanics)
+    rho0 = np.full(s.n_coupling, float(sv.biology.rho_ref))
+    counts = dict.fromkeys(("factor", "tangent", "trisolve", "residual", "psi"), 0)
+    originals = []
+
+    def count(obj, name, key, pred=None):
+        fn = getattr(obj, name)
+        originals.append((obj, name, fn))
+
+        def wrapped(*a, **k):
+            if pred is None or pred(a):
+                counts[key] += 1
+            return fn(*a, **k)
+
+        setattr(obj, name, wrapped)
+
+    count(newton.FactorCache, "factor", "factor")
+    count(newton.FactorCache, "solve", "trisolve")
+    count(MechanicsSolver, "_stress", "residual", lambda a: not a[3])
+    count(MechanicsSolver, "_stress", "tangent", lambda a: a[3])
+    count(MechanicsSolver, "psi_nodal", "psi")
+
+    def load(t: float) -> tuple[float, float]:
+        f, ang = load_at(t, sv.loads)
+        return float(f), float(ang)
+
+    mech = MechanicsParticipant(s, load, rho0)
+    bio = BiologyParticipant(sv.biology, rho0)
+    t0 = time.perf_counter()
+    res = run_coupled(
+        mech,
+        bio,
+        TimeConfig(t_end=steps * sv.time.dt, dt=sv.time.dt),
+        sv.coupling,
+        rho0=rho0,
+        rho_ref=float(sv.biology.rho_ref),
+    )
+    wall = time.perf_counter() - t0
+    for obj, name, fn in originals:
+        setattr(obj, name, fn)
+    its = int(res.iterations.sum())
+    u, rho = mech.u, mech.rho
+    f_ext = s.external_force(*load(steps * sv.time.dt))
+    ind, ptr, shp = s._free_csr
+
+    def tangent():
+        _, A = s._stress(u, rho, True)
+        data = s._K.data(s._element_stiffness(A))[s._free_sel]
+        return sp.csr_matrix((data, ind, ptr), shape=shp)
+
+    unit = {}
+    unit["tangent"], K = best_of(tangent, 3)
+    cache = newton.FactorCache()
+    unit["factor"], _ = best_of(lambda: cache.factor(K, u), 3)
+    b = np.ones(K.shape[0])
+    unit["trisolve"], _ = best_of(lambda: cache.solve(b), 10)
+    unit["residual"], _ = best_of(
+        lambda: s._assemble_vector(s._stress(u, rho, False)[0]) - f_ext, 10
+    )
+    unit["psi"], _ = best_of(lambda: s.psi_nodal(u), 10)
+    per = {k: v / its for k, v in counts.items()}
+    cost = sum(per[k] * unit[k] for k in per)
+    print(f"example 2 HF {size}, {steps} steps, {s.n_dofs} dofs; overrides {overrides}")
+    print(f"coupling iterations {res.iterations.tolist()} ({its})")
+    print("per coupling iteration: " + ", ".join(f"{k} {v:.2f}" for k, v in per.items()))
+    print(
+        "unit costs (min of repeats): "
+        + ", ".join(f"{k} {v * 1e3:.1f} ms" for k, v in unit.items())
+    )
+    print(
+        f"modeled mechanics cost per coupling iteration {cost:.3f} s = "
+        f"{cost / unit['factor']:.2f} factorizations; per step "
+        f"{cost * its / steps / unit['factor']:.1f} factorizations"
+    )
+    print(
+        f"wall {wall / its:.3f} s per coupling iteration = "
+        f"{wall / its / unit['factor']:.2f} factorizations"
+    )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nx", type=int, default=200)
     ap.add_argument("--ny", type=int, default=75)
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--coupled", choices=("coarse", "medium", "paper"), default=None)
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
+    if args.coupled:
+        coupled_counts(args.coupled, args.steps, args.set)
+        return
 
     t0 = time.perf_counter()
     tm = shapes.rectangle(200.0, 80.0, args.nx, args.ny, load="right", fixed="left")
