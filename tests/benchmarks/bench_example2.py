@@ -12,6 +12,8 @@ tolerance 1e-6 on rho and psi, as ``orchestrator/scenarios/example2.toml``):
   skips it; ``--fmu-warm-start latest|state`` chooses the Mechanics.fmu rollback mode,
   default latest as the in-process participant);
 - the monolithic reference on the same steps (``--no-mono`` skips it);
+- ``--repeat R``: the in-process and FMU runs alternately R times, the fastest of
+  each reported (the load of a shared machine drifts between two long runs);
 
 and prints time per step, time per step / one factorization, FMU / in-process,
 staggered / monolithic, the extrapolated wall time of the whole study (140 steps,
@@ -123,13 +125,7 @@ def one_variant(sc, variant: str, a, fmu_root: Path) -> dict:
     out = {"variant": variant, "dofs": solver.n_dofs, "N": solver.n_coupling}
     out["fact"] = factor_time(solver, rho0, a.plain_factor)
 
-    mech = MechanicsParticipant(solver, load, rho0)
-    bio = BiologyParticipant(sv.biology, rho0)
-    res, dts = coupled(sv, mech, bio, rho0, a.steps)
-    out["inproc"] = dts
-    out["iters"] = res.iterations
-    rho_ip = res.final["rho"]
-
+    paths = None
     if a.fmu:
         from fmus.build import build_model_fmus
 
@@ -137,16 +133,34 @@ def one_variant(sc, variant: str, a, fmu_root: Path) -> dict:
         t0 = time.perf_counter()
         paths = build_model_fmus(tmesh, sv.mechanics, sv.biology, d)
         out["fmu_build"] = time.perf_counter() - t0
-        fm = mechanics_fmu(str(paths["Mechanics"]), load, warm_start=a.fmu_warm_start)
-        fb = biology_fmu(str(paths["Biology"]))
-        try:
-            res_f, dts_f = coupled(sv, fm, fb, rho0, a.steps)
-        finally:
-            fm.terminate()
-            fb.terminate()
-        out["fmu"] = dts_f
-        out["fmu_iters"] = res_f.iterations
-        out["fmu_vs_inproc_rho"] = float(np.max(np.abs(res_f.final["rho"] - rho_ip)))
+    # --repeat R: in process and FMU alternately, R times (fresh participants and
+    # solvers), the fastest of each kept: on a shared machine the load drifts between
+    # two long runs; alternating and taking the minimum compares them under the same load
+    out["reps"] = []
+    for rep in range(max(1, a.repeat)):
+        s_rep = solver if rep == 0 else MechanicsSolver(tmesh, sv.mechanics)
+        mech = MechanicsParticipant(s_rep, load, rho0)
+        bio = BiologyParticipant(sv.biology, rho0)
+        res_r, dts = coupled(sv, mech, bio, rho0, a.steps)
+        if rep == 0 or dts.sum() < out["inproc"].sum():
+            res, out["inproc"] = res_r, dts
+        times = [float(dts.sum())]
+        if paths is not None:
+            fm = mechanics_fmu(str(paths["Mechanics"]), load, warm_start=a.fmu_warm_start)
+            fb = biology_fmu(str(paths["Biology"]))
+            try:
+                res_f, dts_f = coupled(sv, fm, fb, rho0, a.steps)
+            finally:
+                fm.terminate()
+                fb.terminate()
+            if rep == 0 or dts_f.sum() < out["fmu"].sum():
+                out["fmu"] = dts_f
+            out["fmu_iters"] = res_f.iterations
+            out["fmu_vs_inproc_rho"] = float(np.max(np.abs(res_f.final["rho"] - res.final["rho"])))
+            times.append(float(dts_f.sum()))
+        out["reps"].append(times)
+    out["iters"] = res.iterations
+    rho_ip = res.final["rho"]
 
     if a.mono:
         mono = MonolithicSolver(
@@ -207,6 +221,13 @@ def main(argv=None) -> int:
         default="latest",
         choices=("latest", "state"),
         help="Mechanics.fmu warm_start through mechanics_fmu (default latest, as in process)",
+    )
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run in process and through the FMUs alternately this many times; "
+        "report the fastest of each (default 1)",
     )
     ap.add_argument("--scaling", action="store_true")
     ap.add_argument("--scaling-steps", type=int, default=3)
@@ -273,6 +294,11 @@ def main(argv=None) -> int:
                 f"  monolithic:    {mo:.2f} s/step (steps 2..: {mo2:.2f}); staggered / "
                 f"monolithic = {ip / mo:.2f} (steps 2..: {ip2 / mo2:.2f}); "
                 f"max |rho_GS - rho_mono| / rho* = {r['mono_vs_gs_rho']:.2e}"
+            )
+        if len(r["reps"]) > 1:
+            print(
+                f"  fastest of {len(r['reps'])} alternating runs; total s per run "
+                f"(in process, FMU): {[[round(x, 2) for x in t] for t in r['reps']]}"
             )
         print(f"  peak memory so far: {r['peak_mb']:.0f} MB")
     print(
