@@ -2,11 +2,12 @@
 
 Reads only the files a run writes (``summary.json``, ``zones.csv``, ``coupling.csv``,
 ``scenario.toml`` and, for the prosthesis neck, the example-1 VTU at the walking peak),
-so the table can be regenerated from any pair of runs::
+so the table can be regenerated from any pair of runs (the default run, through the FMUs,
+or ``--in-process``: the same numbers to the coupling tolerance)::
 
-    bone-cosim run example1 --in-process --out /work/runs/ex1 -q
-    bone-cosim run example2 --in-process --out /work/runs/ex2 -q
-    python tests/benchmarks/results_table.py --ex1 /work/runs/ex1 --ex2 /work/runs/ex2
+    bone-cosim run example2 --out /work/runs/ex2_t15 -q
+    bone-cosim run example1 --out /work/runs/ex1_t15_fmu -q
+    python tests/benchmarks/results_table.py --ex1 /work/runs/ex1_t15_fmu --ex2 /work/runs/ex2_t15
 
 ``--ex2`` takes one or more directories (e.g. HF and FP run separately with
 ``--set 'variants=["hf"]'``); their femurs are merged (a femur in a later directory
@@ -44,6 +45,7 @@ class Growth:
         self.coupling: dict[str, list[dict]] = {}
         self.run_time: dict[str, float] = {}
         self.scenario: dict = {}
+        self.fmu: dict[str, bool | None] = {}
         for d in dirs:
             s = json.loads((d / "summary.json").read_text())
             self.scenario = self.scenario or s.get("scenario", {})
@@ -51,6 +53,7 @@ class Growth:
             for femur in femurs:
                 self.units[femur] = s["units"][femur]
                 self.run_time[femur] = s.get("run_time_s", float("nan")) / len(femurs)
+                self.fmu[femur] = s.get("fmu")
             # a femur found in a later directory replaces the same femur of an earlier one
             for target, name in ((self.rows, "zones.csv"), (self.coupling, "coupling.csv")):
                 got: dict[str, list[dict]] = {}
@@ -134,6 +137,7 @@ class Activities:
         self.status = s.get("status")
         self.scenario = s.get("scenario", {})
         self.coupling = read_csv(d / "coupling.csv")
+        self.fmu = s.get("fmu")
 
     def zone_peak(self, femur: str, activity: str, zone: str) -> float | None:
         z = self.units.get(f"{femur}_{activity}", {}).get("zones", {}).get(zone)
@@ -321,7 +325,16 @@ def run_info(ex1: Activities | None, ex2: Growth | None) -> str:
                     f"{it['not_converged']}), mechanics {it['mech_s']:.0f} s, biology "
                     f"{it['bio_s']:.1f} s"
                 )
-        L.append(f"  run time (summary.json) {sum(ex2.run_time.values()):.0f} s")
+        ratios = []
+        for t in range(1, 8):
+            a, b = ex2.at("fp", "zone4", t, "strain"), ex2.at("hf", "zone3", t, "strain")
+            ratios.append(f"{a / b:.2f}" if a is not None and b else "n/a")
+        L.append(f"  zone 4 (FP) / zone 3 (HF) strain at t = 1..7: {' '.join(ratios)}")
+        how = {True: "FMUs", False: "in process", None: "?"}
+        L.append(
+            f"  run time (summary.json) {sum(ex2.run_time.values()):.0f} s; participants: "
+            + ", ".join(f"{f.upper()} {how[v]}" for f, v in ex2.fmu.items())
+        )
     if ex1 is not None:
         sc = ex1.scenario
         steps = len(ex1.coupling)
@@ -329,7 +342,8 @@ def run_info(ex1: Activities | None, ex2: Growth | None) -> str:
         L.append(
             f"ex. 1: status {ex1.status}; thickness {sc.get('mechanics', {}).get('thickness')} "
             f"mm, dt = {sc.get('time', {}).get('dt')}; {steps} steps, {it} solves; run time "
-            f"{ex1.run_time:.0f} s"
+            f"{ex1.run_time:.0f} s; participants: "
+            f"{ {True: 'FMUs', False: 'in process'}.get(ex1.fmu, '?') }"
         )
     return "\n".join(L)
 

@@ -309,14 +309,16 @@ def test_example2_full_length_qualitative_findings(tmp_path):
     rows = read_csv(out / "zones.csv")
     hf, fp = s["units"]["hf"], s["units"]["fp"]
     # stress shielding in the FP calcar: strong after the first load step (zone 4 / zone 3
-    # = 0.57 in our run), weaker but still present at t = 7 (0.91)
+    # = 0.40 in our run, 15 mm slice), weaker but still present at t = 7 (0.87)
     assert fp["zones"]["zone4"]["final_rho"] < hf["zones"]["zone3"]["final_rho"]
     at1 = {(r["femur"], r["zone"]): r["rho"] for r in rows if abs(r["t"] - 1.0) < 1e-9}
     assert at1["fp", "zone4"] < 0.7 * at1["hf", "zone3"]
-    # cortical walls medially and laterally, much denser than the canal
+    # cortical walls medially and laterally, well above the initial 800 kg/m^3 and much
+    # denser than the canal (15 mm slice: lateral walls 1433 HF / 1424 FP, medial 1693 /
+    # 1678; densities scale as (F / thickness)^(2/5), 1690-1990 with the former 10 mm)
     for u in (hf, fp):
         p = u["shaft_profile"]
-        assert p["medial_wall_max_rho"] > 1500 and p["lateral_wall_max_rho"] > 1500
+        assert p["medial_wall_max_rho"] > 1300 and p["lateral_wall_max_rho"] > 1300
         assert p["canal_min_rho"] < 0.6 * min(p["medial_wall_max_rho"], p["lateral_wall_max_rho"])
     # relaxation to equilibrium at the end of each unit load step: the stimulus of the
     # loaded zones is back near psi* and the density has stopped changing
