@@ -159,6 +159,15 @@ def build_slave_fmu(
         shim = compile_status_shim(tmp / f"{model_id}.so", libpython=libpython)
         final = out_dir / f"{model_id}.fmu"
         inner_so = f"binaries/linux64/{model_id}.so"
+        with zipfile.ZipFile(fmu) as zin:
+            if inner_so not in zin.namelist():
+                import pythonfmu
+
+                raise BuildError(
+                    f"pythonfmu built {fmu.name} without {inner_so}: the pythonfmu imported "
+                    f"here ({Path(pythonfmu.__file__).parent}) has no resources/binaries "
+                    "(is it the copy inside an FMU loaded in this process?)"
+                )
         with (
             zipfile.ZipFile(fmu) as zin,
             zipfile.ZipFile(final, "w", compression=zipfile.ZIP_DEFLATED) as zout,

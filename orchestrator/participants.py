@@ -301,6 +301,27 @@ def indexed_value_references(model_description: Any) -> dict[str, np.ndarray]:
     return out
 
 
+def _pin_host_packages() -> None:
+    """Import this host's own ``pythonfmu`` and project packages before an FMU loads.
+
+    A pythonfmu FMU loaded in this process runs its slave in this interpreter: the
+    slave's imports put the FMU's ``resources/`` (its own copies of ``pythonfmu``,
+    ``mechanics``, ``biology``, ``fmus``) first on ``sys.path``. A package not yet
+    imported here would then come from the FMU's temporary directory for the rest of
+    the process. For ``pythonfmu`` that breaks later FMU builds in the same process:
+    the copy in an FMU has no ``resources/binaries``, so the builder made FMUs without
+    ``pythonfmu-export.so`` (seen after a resumed run in a test session). Importing the
+    host's packages first makes every later import find them in ``sys.modules``.
+    """
+    import importlib
+
+    for name in ("pythonfmu", "pythonfmu.builder", "mechanics", "biology", "fmus"):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # a host without the package: the FMU brings its own
+            pass
+
+
 class FMUParticipant:
     """An FMI 2.0 co-simulation FMU through fmpy.
 
@@ -368,6 +389,7 @@ class FMUParticipant:
             modelIdentifier=cs.modelIdentifier,
             instanceName=self.name,
         )
+        _pin_host_packages()
         self._call("instantiate")
         self._call("setupExperiment", startTime=t0)
         self._set_parameters(parameters or {})
