@@ -276,6 +276,12 @@ class Mechanics(VectorSlave):
         once more from the state's displacement before the step is discarded.
         """
         latest = self._latest if self.warm_start_latest else None
+        cache = getattr(self.solver, "factor_cache", None)
+        if cache is not None:
+            # latest mode never selects an older factorization again (a restore keeps
+            # the current one; an exact restore rebuilds at the anchor): keep one,
+            # about 0.2 GB per factorization at the paper's size (state mode: 4)
+            cache.keep = 1 if self.warm_start_latest else 4
         sol = self._solve(latest)
         if not sol.newton.converged and latest is not None:
             sol = self._solve()
