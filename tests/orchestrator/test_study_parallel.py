@@ -18,9 +18,13 @@ from orchestrator.study import InjectedFailure, StudyError, resume_study, run_st
 
 SHORT = ["time.t_end=0.1", "time.output_times=[0.05, 0.1]"]
 VALUES = ("t", "load_N", "rho", "psi", "stimulus", "von_mises", "strain")
-#: A resumed run restarts the master's memory of past steps (not in the checkpoint), so it
-#: agrees with the uninterrupted run to the coupling tolerance (as in tests/examples).
+#: A resumed in-process run restarts the mechanics from the checkpointed displacement with
+#: a new factorization (the in-process state has no factorization anchor), so it agrees with
+#: the uninterrupted run to the Newton tolerance (as in tests/examples): relative 1e-9, and
+#: for the stress and strain of a nearly unloaded zone (the shielded FP zone 4 carries about
+#: 0.01 MPa at the 15 mm slice) absolutely 1e-6 MPa and 1e-9.
 RESUMED = 1e-9
+ABS = {"von_mises": 1e-6, "strain": 1e-9}
 
 
 def _scenario():
@@ -49,7 +53,8 @@ def _zones(out: Path) -> dict[tuple, dict]:
 def _assert_same_rows(got: dict, ref: dict, rel: float) -> None:
     for key, r in got.items():
         for k in VALUES:
-            assert r[k] == pytest.approx(ref[key][k], rel=rel, abs=1e-300), (key, k)
+            tol_abs = ABS.get(k, 1e-300) if rel >= RESUMED else 1e-300
+            assert r[k] == pytest.approx(ref[key][k], rel=rel, abs=tol_abs), (key, k)
 
 
 def _summary(out: Path) -> dict:
