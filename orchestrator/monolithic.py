@@ -258,24 +258,46 @@ class MonolithicSolver:
         )
 
 
-def _solve(J: sp.csc_matrix, b: np.ndarray) -> np.ndarray:
+def _solve(J: sp.csc_matrix, b: np.ndarray, rtol: float = 1e-6) -> np.ndarray:
     """Sparse LU solve of the (structurally symmetric) Jacobian.
 
     SuperLU with MMD on J^T + J and diagonal pivots preferred (threshold 1e-3):
     the same answer as ``spsolve`` (COLAMD, partial pivoting) to round-off, about
-    2 times faster at 50k unknowns (tests/benchmarks/bench_example2.py). A singular
-    factor gives NaNs (the caller reports a singular Jacobian).
+    2 times faster at 50k unknowns (tests/benchmarks/bench_example2.py). The coupled
+    Jacobian is not symmetric in its values, so diagonal pivots can be poor: the
+    solution is checked (``|J x - b| <= rtol |b|``), refined twice with the same
+    factors if needed, and solved again with partial pivoting (COLAMD,
+    ``diag_pivot_thresh = 1``) if still inaccurate. A singular factor gives NaNs
+    (the caller reports a singular Jacobian).
     """
-    try:
-        lu = spla.splu(
-            sp.csc_matrix(J),
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=1e-3,
-            options={"SymmetricMode": True},
-        )
-    except RuntimeError:
-        return np.full(b.shape, np.nan)
-    return lu.solve(b)
+    J = sp.csc_matrix(J)
+    nb = max(float(np.linalg.norm(b)), 1e-300)
+    best, best_r = np.full(b.shape, np.nan), np.inf
+    attempts = (
+        {
+            "permc_spec": "MMD_AT_PLUS_A",
+            "diag_pivot_thresh": 1e-3,
+            "options": {"SymmetricMode": True},
+        },
+        {"permc_spec": "COLAMD", "diag_pivot_thresh": 1.0},
+    )
+    for opts in attempts:
+        try:
+            lu = spla.splu(J, **opts)
+        except RuntimeError:
+            continue
+        x = lu.solve(b)
+        for _ in range(3):
+            if not np.all(np.isfinite(x)):
+                break
+            r = b - J @ x
+            rn = float(np.linalg.norm(r)) / nb
+            if rn < best_r:
+                best, best_r = x, rn
+            if rn <= rtol:
+                return x
+            x = x + lu.solve(r)
+    return best  # the most accurate finite solution found (NaN if none)
 
 
 @dataclass(kw_only=True)

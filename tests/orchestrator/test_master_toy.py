@@ -346,3 +346,29 @@ def test_loose_jacobi_and_biology_first_are_first_order_too(scheme, order):
         errs.append(np.max(np.abs(res.final["rho"] - ref.rho[-1])) / 800.0)
     slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
     assert abs(slope - 1.0) < 0.2, (slope, errs)
+
+
+def test_monolithic_linear_solve_checks_accuracy_and_falls_back(monkeypatch):
+    """An inaccurate diagonal-pivot LU is refined, then replaced by partial pivoting."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    import orchestrator.monolithic as mono
+
+    rng = np.random.default_rng(3)
+    n = 60
+    J = sp.csc_matrix(sp.random(n, n, density=0.1, random_state=4) + 5 * sp.eye(n))
+    b = rng.random(n)
+    real_splu = spla.splu
+    calls = []
+
+    def poor_splu(A, **kw):  # the symmetric-mode factors are those of 2 A: a poor LU
+        calls.append(kw.get("permc_spec"))
+        if kw.get("options", {}).get("SymmetricMode"):
+            return real_splu(sp.csc_matrix(2 * A), **kw)
+        return real_splu(A, **kw)
+
+    monkeypatch.setattr(mono.spla, "splu", poor_splu)
+    x = mono._solve(J, b)
+    assert calls == ["MMD_AT_PLUS_A", "COLAMD"]
+    assert np.linalg.norm(J @ x - b) <= 1e-6 * np.linalg.norm(b)
