@@ -356,6 +356,19 @@ class _Run:
                 "extra": str(z["extra"]),
             }
 
+    def take_ckpt_meta(self, unit: str, meta: dict | None) -> bool:
+        """Take a checkpoint's extra metrics and run time; True if its unit is done."""
+        import json
+
+        if meta is None:
+            return False
+        self.extra[unit] = json.loads(meta["extra"])
+        self.elapsed_before = max(self.elapsed_before, meta["elapsed"])
+        if meta["done"]:
+            self.done_steps += self.n_steps
+            return True
+        return False
+
     def save_ckpt(self, unit, step, t, done, rho, psi, mech, bio, u_post, master=None) -> None:
         import json
 
@@ -511,13 +524,7 @@ class _Run:
         for variant, activity in self.units:
             unit = self.unit_name(variant, activity)
             ck = self.load_ckpt(unit)
-            if ck is not None:
-                import json
-
-                self.extra[unit] = json.loads(ck["extra"])
-                self.elapsed_before = max(self.elapsed_before, ck["elapsed"])
-            if ck is not None and ck["done"]:
-                self.done_steps += self.n_steps
+            if self.take_ckpt_meta(unit, ck):
                 continue
             self._drop_rows(variant, activity, ck["step"] if ck else -1)
             if variant not in femurs:
@@ -981,17 +988,11 @@ class _Parallel:
 
     # setup --------------------------------------------------------------------------------
     def _prepare(self) -> None:
-        import json
-
         r = self.r
         for variant, activity in r.units:
             unit = r.unit_name(variant, activity)
             meta = r.ckpt_meta(unit)
-            if meta is not None:
-                r.extra[unit] = json.loads(meta["extra"])
-                r.elapsed_before = max(r.elapsed_before, meta["elapsed"])
-            if meta is not None and meta["done"]:
-                r.done_steps += r.n_steps
+            if r.take_ckpt_meta(unit, meta):
                 continue
             r._drop_rows(variant, activity, meta["step"] if meta else -1)
             r.done_steps += meta["step"] if meta else 0

@@ -188,6 +188,31 @@ def test_malformed_scenario_is_rejected_naming_the_key(tmp_path, capsys):
     assert not (tmp_path / "b" / "zones.csv").exists()
 
 
+def _kill_after_first_step(cmd: list[str], out: Path, poll=None) -> int:
+    """Start ``cmd``, SIGKILL it once ``out/coupling.csv`` has a row; returns its pid.
+
+    ``poll(pid)`` is called at every look (and once more just before the kill).
+    """
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 600
+    try:
+        while time.monotonic() < deadline:
+            if poll is not None:
+                poll(proc.pid)
+            coupling = out / "coupling.csv"
+            if coupling.is_file() and len(read_csv(coupling)) >= 1:
+                break
+            if proc.poll() is not None:
+                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
+            time.sleep(0.1)
+        if poll is not None:
+            poll(proc.pid)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    return proc.pid
+
+
 def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     """Kill a run (SIGKILL) after one step, resume it, compare with the uninterrupted run."""
     import shutil
@@ -197,19 +222,7 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     shutil.copytree(example2 / "fmus" / "hf", out / "fmus" / "hf")
     cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
     cmd += [*SHORT_GROWTH, "--set", 'variants=["hf"]', "-q", "--no-figures"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 600
-    try:
-        while time.monotonic() < deadline:
-            coupling = out / "coupling.csv"
-            if coupling.is_file() and len(read_csv(coupling)) >= 1:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
-            time.sleep(0.2)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait()
+    _kill_after_first_step(cmd, out)
     done = len(read_csv(out / "coupling.csv"))
     assert done == 1, "the run must be killed midway"
     assert json.loads((out / "summary.json").read_text())["status"] == "running"
@@ -258,22 +271,8 @@ def test_killed_parallel_run_resumes_to_the_same_result(example2, tmp_path):
         shutil.copytree(example2 / "fmus" / v, out / "fmus" / v)
     cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
     cmd += [*SHORT_GROWTH, "--jobs", "2", "-q", "--no-figures"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 600
     children: dict[int, str] = {}
-    try:
-        while time.monotonic() < deadline:
-            children |= _children(proc.pid)
-            coupling = out / "coupling.csv"
-            if coupling.is_file() and len(read_csv(coupling)) >= 1:
-                break
-            if proc.poll() is not None:
-                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
-            time.sleep(0.1)
-        children |= _children(proc.pid)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait()
+    _kill_after_first_step(cmd, out, poll=lambda pid: children.update(_children(pid)))
     done = read_csv(out / "coupling.csv")
     assert 1 <= len(done) < 4, "the run must be killed midway"
     assert json.loads((out / "summary.json").read_text())["status"] == "running"
