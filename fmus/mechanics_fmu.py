@@ -7,7 +7,10 @@ Variables (N coupling nodes, order of ``resources/model/coupling.npz``):
 - outputs ``psi[1..N]`` (MPa, nodal psi_neo, lumped P1 projection), per zone
   ``<zone>.von_mises`` (MPa), ``<zone>.strain`` (1, equivalent Green-Lagrange strain),
   ``<zone>.psi`` (MPa) (area averages), ``head_displacement.x`` / ``.y`` (mm, mean over
-  the load boundary), ``max_von_mises`` (MPa), ``newton_iterations`` (1);
+  the load boundary), ``max_von_mises`` (MPa), ``newton_iterations`` (1), and the cost
+  counters ``factorizations`` (1) and ``factorization_time`` (s): the sparse
+  factorizations of the tangent made so far by this instance and their wall time
+  (cumulative, not rolled back by ``fmi2SetFMUstate``);
 - parameters: every numeric field of :class:`mechanics.config.MechanicsConfig`
   (``materials.<region>.lam`` ..., ``thickness``, ``newton.rtol`` ...; Integers
   ``newton.max_iter``, ``newton.max_substeps``, ``intorder``);
@@ -155,12 +158,27 @@ class Mechanics(VectorSlave):
             maximum=WARM_START_LATEST,
             choices="0 = state, 1 = latest",
         )
+        # cost counters of the solver's sparse factorizations (cumulative, never rolled
+        # back by a state restore: they are read from the solver when read); registered
+        # last, so the value references of the variables above are unchanged
+        self.add_real(
+            "factorizations",
+            causality="output",
+            unit="1",
+            description="sparse factorizations of the tangent made so far (cost counter)",
+        )
+        self.add_real(
+            "factorization_time",
+            causality="output",
+            unit="s",
+            description="wall time spent in those factorizations (cost counter)",
+        )
         self.finalize_variables()
         # outputs other than psi and newton_iterations are computed on demand after a
         # step (a coupling iteration reads only psi; the post-processing costs about a
         # quarter of a chord Newton solve at paper size)
         self._lazy = np.ones(self._values.size, dtype=bool)
-        for name in ("psi", "newton_iterations"):
+        for name in ("psi", "newton_iterations", "factorizations", "factorization_time"):
             self._lazy[self._slices[name]] = False
         for spec in self._real_specs:
             if spec.causality != "output":
@@ -252,6 +270,10 @@ class Mechanics(VectorSlave):
     @guarded(default=lambda self, vrs: [float("nan")] * len(vrs))
     def get_real(self, vrs) -> list[float]:
         """Values for ``vrs``; computes the pending post-processing first if asked for."""
+        cache = getattr(self.solver, "factor_cache", None)
+        if cache is not None:
+            self.set_array("factorizations", float(cache.factorizations))
+            self.set_array("factorization_time", float(cache.factor_seconds))
         if self._pending is not None:
             idx = np.asarray(vrs, dtype=np.int64)
             if idx.size and np.any(self._lazy[idx[(idx >= 0) & (idx < self._lazy.size)]]):

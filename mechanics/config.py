@@ -8,6 +8,7 @@ Units: mm, N, MPa; densities in kg/m^3 (only the ratio rho / rho_ref enters).
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from dataclasses import dataclass, field
 from typing import Literal
@@ -133,6 +134,12 @@ class NewtonConfig:
         the error of each solve is ``forcing`` times that change and tightens as the
         coupling converges (an inexact Newton forcing term). Not for stand-alone
         solves: a cold solve is then only accurate to ``forcing``.
+    factorization
+        Sparse factorization of the tangent (:class:`mechanics.newton.FactorCache`):
+        ``"auto"`` (default) CHOLMOD supernodal Cholesky when ``cvxopt`` is installed
+        (``pip install 'bone-cosim[fast]'``), else SuperLU in symmetric mode;
+        ``"cholmod"`` (an error without cvxopt) or ``"superlu"``. Results agree
+        within the Newton tolerance; CHOLMOD is 6-7 times faster at paper size.
     """
 
     rtol: float = 1e-8
@@ -142,6 +149,7 @@ class NewtonConfig:
     max_iter: int = 25
     max_substeps: int = 8
     forcing: float = 0.0
+    factorization: Literal["auto", "cholmod", "superlu"] = "auto"
 
     def __post_init__(self) -> None:
         for name in ("rtol", "atol", "inc_rtol", "inc_atol"):
@@ -150,6 +158,16 @@ class NewtonConfig:
                 raise ConfigError(f"NewtonConfig.{name} must be finite and >= 0, got {v!r}")
         if not (math.isfinite(self.forcing) and 0.0 <= self.forcing < 1.0):
             raise ConfigError(f"NewtonConfig.forcing must be in [0, 1), got {self.forcing!r}")
+        if self.factorization not in ("auto", "cholmod", "superlu"):
+            raise ConfigError(
+                "NewtonConfig.factorization must be 'auto', 'cholmod' or 'superlu', "
+                f"got {self.factorization!r}"
+            )
+        if self.factorization == "cholmod" and importlib.util.find_spec("cvxopt") is None:
+            raise ConfigError(
+                "NewtonConfig.factorization = 'cholmod' needs cvxopt (CHOLMOD), which is "
+                "not installed: pip install 'bone-cosim[fast]', or use 'auto' or 'superlu'"
+            )
         if self.max_iter < 1:
             raise ConfigError(f"NewtonConfig.max_iter must be >= 1, got {self.max_iter!r}")
         if self.max_substeps < 0:

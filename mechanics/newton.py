@@ -35,6 +35,7 @@ number of factorizations.
 from __future__ import annotations
 
 import hashlib
+import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -85,8 +86,118 @@ class NewtonResult:
     factorizations: int = 0
 
 
+#: Factorization backends of :class:`FactorCache` (``NewtonConfig.factorization``).
+FACTORIZATIONS = ("auto", "cholmod", "superlu")
+
+
+def cholmod_available() -> bool:
+    """True if CHOLMOD (through ``cvxopt``, the ``fast`` extra) can be imported."""
+    try:
+        from cvxopt import cholmod  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _SuperLUFactor:
+    """SuperLU in symmetric mode (MMD on A^T + A, diagonal pivots preferred)."""
+
+    kind = "superlu"
+
+    def __init__(self, K: sp.csc_matrix, pivot_threshold: float) -> None:
+        self.lu = spla.splu(
+            K,
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=pivot_threshold,
+            options={"SymmetricMode": True},
+        )
+        self.nnz = int(self.lu.L.nnz + self.lu.U.nnz)
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        return self.lu.solve(b)
+
+
+class _CholmodFactor:
+    """One numeric CHOLMOD factorization (a symbolic factor object, recycled)."""
+
+    kind = "cholmod"
+
+    def __init__(self, F, pattern: _CholmodPattern) -> None:
+        self.F, self.pattern = F, pattern
+        self.nnz = pattern.nnz_factor
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        from cvxopt import cholmod, matrix
+
+        X = matrix(np.ascontiguousarray(b, dtype=float))
+        cholmod.solve(self.F, X)
+        return np.asarray(X).reshape(-1)
+
+
+class _CholmodPattern:
+    """The sparsity pattern of a tangent with its CHOLMOD symbolic analysis.
+
+    The lower triangle of the (sorted) CSC pattern is copied once into a ``cvxopt``
+    sparse matrix; a new tangent of the same pattern only replaces its values (a few
+    ms at 160k dofs, against 0.4 s for building it). The symbolic analysis (AMD
+    ordering, supernodes: about 0.2 s at 160k dofs) is done once per factor object,
+    and factor objects of evicted factorizations are recycled (the numeric
+    factorization overwrites them), so the analysis is not repeated while the
+    pattern stays the same.
+    """
+
+    def __init__(self, K: sp.csc_matrix) -> None:
+        from cvxopt import amd, spmatrix
+
+        self.indptr = K.indptr.copy()
+        self.indices = K.indices.copy()
+        n = K.shape[0]
+        col = np.repeat(np.arange(n, dtype=np.int64), np.diff(K.indptr))
+        self.mask = K.indices >= col
+        rows = K.indices[self.mask].astype(np.int64)
+        self.A = spmatrix(K.data[self.mask], rows, col[self.mask], (n, n), "d")
+        colptr, rowind, _ = self.A.CCS
+        if not (
+            np.array_equal(
+                np.asarray(colptr).ravel(),
+                np.r_[0, np.cumsum(np.bincount(col[self.mask], minlength=n))],
+            )
+            and np.array_equal(np.asarray(rowind).ravel(), rows)
+        ):  # pragma: no cover - cvxopt keeps the sorted CSC order; checked, not assumed
+            raise RuntimeError("cvxopt reordered the tangent pattern")
+        self.perm = amd.order(self.A)
+        self.free: list = []  # recycled factor objects
+        self.nnz_factor = 0
+
+    def matches(self, K: sp.csc_matrix) -> bool:
+        return np.array_equal(K.indptr, self.indptr) and np.array_equal(K.indices, self.indices)
+
+    def factor(self, K: sp.csc_matrix) -> _CholmodFactor:
+        """Numeric factorization of ``K``; ArithmeticError if not positive definite."""
+        from cvxopt import cholmod, matrix
+
+        self.A.V = matrix(np.ascontiguousarray(K.data[self.mask]))
+        F = self.free.pop() if self.free else cholmod.symbolic(self.A, p=self.perm)
+        try:
+            cholmod.numeric(self.A, F)
+        except ArithmeticError:
+            self.free.append(F)
+            raise
+        return _CholmodFactor(F, self)
+
+    def release(self, fac: _CholmodFactor) -> None:
+        self.free.append(fac.F)
+
+
+def _asymmetry(K: sp.csc_matrix) -> float:
+    """||K x - K^T x|| / ||K x|| for a fixed pseudo-random x (two products)."""
+    x = np.sin(np.arange(K.shape[0], dtype=float) * 0.7 + 0.3)
+    a, b = K @ x, K.T @ x
+    return _norm(a - b) / max(_norm(a), 1e-300)
+
+
 class FactorCache:
-    """Sparse LU factorizations of the free-dof tangent kept between Newton solves.
+    """Sparse factorizations of the free-dof tangent kept between Newton solves.
 
     Each factorization is recorded with its *anchor*: the displacement and the
     context (the density, set by the owner in :attr:`context`) at which the tangent
@@ -94,6 +205,16 @@ class FactorCache:
     factorization again (bit-identical repeats; see
     :meth:`mechanics.solver.MechanicsSolver.set_factor_anchor`). The last ``keep``
     factorizations are kept.
+
+    Backends (``backend``): ``"cholmod"``, the supernodal sparse Cholesky of
+    CHOLMOD through ``cvxopt`` (the optional ``fast`` extra; 6-7 times faster than
+    SuperLU at the paper's 124k-163k dofs), with the symbolic analysis kept for the
+    mesh's pattern; ``"superlu"``, SuperLU in symmetric mode (the default install);
+    ``"auto"`` (default), CHOLMOD when cvxopt is installed, else SuperLU. The
+    tangent of a hyperelastic body under dead loads is symmetric and, at a stable
+    equilibrium, positive definite. A tangent that is not symmetric (checked with
+    two products, relative 1e-8) or not positive definite (CHOLMOD stops) is
+    factorized by SuperLU instead, counted in :attr:`fallbacks`.
 
     Parameters
     ----------
@@ -122,11 +243,20 @@ class FactorCache:
     growth
         With acceleration, a first chord step that increases the residual by less
         than this factor is left to Anderson's second step instead of refactorizing.
+    backend
+        ``"auto"``, ``"cholmod"`` or ``"superlu"`` (above).
 
     Attributes
     ----------
     factorizations
         Number of factorizations made so far.
+    factor_seconds
+        Wall time spent in them (the numeric factorizations, with the symbolic
+        analysis when the pattern is new), for cost ratios measured in the same run.
+    fallbacks
+        Factorizations done by SuperLU although the backend is CHOLMOD.
+    backend
+        The backend in use (``"cholmod"`` or ``"superlu"``; ``"auto"`` resolved).
     context
         Array the owner sets before a solve (the density); stored in the anchor.
     anchor
@@ -142,6 +272,7 @@ class FactorCache:
         cold_chord: bool = True,
         max_chord: float = 10.0,
         growth: float = 10.0,
+        backend: str = "auto",
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -149,6 +280,16 @@ class FactorCache:
             raise ValueError(f"FactorCache keep={keep!r} must be >= 1")
         if anderson < 0:
             raise ValueError(f"FactorCache anderson={anderson!r} must be >= 0")
+        if backend not in FACTORIZATIONS:
+            raise ValueError(f"FactorCache backend={backend!r} is not one of {FACTORIZATIONS}")
+        if backend == "auto":
+            backend = "cholmod" if cholmod_available() else "superlu"
+        elif backend == "cholmod" and not cholmod_available():
+            raise ImportError(
+                "factorization 'cholmod' needs cvxopt (CHOLMOD): "
+                "pip install 'bone-cosim[fast]', or choose factorization = 'superlu'"
+            )
+        self.backend = backend
         self.rate = float(rate)
         self.anderson = int(anderson)
         self.max_chord = float(max_chord)
@@ -157,11 +298,12 @@ class FactorCache:
         self.pivot_threshold = float(pivot_threshold)
         self.keep = int(keep)
         self.factorizations = 0
+        self.factor_seconds = 0.0
+        self.fallbacks = 0
         self.context: np.ndarray = np.zeros(0)
-        self._lus: OrderedDict[bytes, tuple[spla.SuperLU, tuple[np.ndarray, np.ndarray]]] = (
-            OrderedDict()
-        )
+        self._lus: OrderedDict[bytes, tuple[_SuperLUFactor | _CholmodFactor, tuple]] = OrderedDict()
         self._key: bytes | None = None
+        self._pattern: _CholmodPattern | None = None
 
     @staticmethod
     def anchor_key(u: np.ndarray, context: np.ndarray) -> bytes:
@@ -173,8 +315,8 @@ class FactorCache:
         return h.digest()
 
     @property
-    def lu(self) -> spla.SuperLU | None:
-        """The current factorization (None: none selected)."""
+    def lu(self) -> _SuperLUFactor | _CholmodFactor | None:
+        """The current factorization (None: none selected); ``.solve(b)``, ``.nnz``."""
         entry = self._lus.get(self._key) if self._key is not None else None
         return None if entry is None else entry[0]
 
@@ -195,23 +337,46 @@ class FactorCache:
             return True
         return False
 
+    def _evict(self, n_keep: int) -> None:
+        while len(self._lus) > n_keep:
+            _, (fac, _) = self._lus.popitem(last=False)
+            if isinstance(fac, _CholmodFactor) and fac.pattern is self._pattern:
+                self._pattern.release(fac)
+
+    def _factorize(self, K: sp.spmatrix) -> _SuperLUFactor | _CholmodFactor:
+        if self.backend == "cholmod" and _asymmetry(K) <= 1e-8:
+            # symmetric: the CSC arrays of K^T (the CSR arrays of K, no conversion)
+            Kc = K.T.tocsc() if K.format == "csr" else K.tocsc()
+            if not Kc.has_sorted_indices:
+                Kc = Kc.sorted_indices()
+            if self._pattern is None or not self._pattern.matches(Kc):
+                self._evict(0)  # factor objects of the old pattern are not recycled
+                self._pattern = _CholmodPattern(Kc)
+            try:
+                return self._pattern.factor(Kc)
+            except ArithmeticError:
+                pass  # not positive definite
+        if self.backend == "cholmod":
+            self.fallbacks += 1
+        return _SuperLUFactor(sp.csc_matrix(K), self.pivot_threshold)
+
     def factor(self, K: sp.spmatrix, u: np.ndarray | None = None) -> None:
-        """Factorize ``K`` (free dofs) with SuperLU in symmetric mode; anchor ``(u, context)``."""
+        """Factorize ``K`` (free dofs); anchor ``(u, context)``."""
         self._key = None
-        lu = spla.splu(
-            sp.csc_matrix(K),
-            permc_spec="MMD_AT_PLUS_A",
-            diag_pivot_thresh=self.pivot_threshold,
-            options={"SymmetricMode": True},
-        )
+        # the new factorization replaces the oldest one when the cache is full: its
+        # factor object is recycled (CHOLMOD) before the new one is made
+        self._evict(self.keep - 1)
+        t0 = time.perf_counter()
+        fac = self._factorize(K if sp.issparse(K) else sp.csc_matrix(K))
+        self.factor_seconds += time.perf_counter() - t0
         self.factorizations += 1
         ua = np.zeros(0) if u is None else np.array(u, dtype=float, copy=True)
         anchor = (ua, np.array(self.context, dtype=float, copy=True))
         key = self.anchor_key(*anchor)
-        self._lus[key] = (lu, anchor)
-        self._lus.move_to_end(key)
-        while len(self._lus) > self.keep:
-            self._lus.popitem(last=False)
+        old = self._lus.pop(key, None)
+        if isinstance(old and old[0], _CholmodFactor) and old[0].pattern is self._pattern:
+            self._pattern.release(old[0])
+        self._lus[key] = (fac, anchor)
         self._key = key
 
     def solve(self, b: np.ndarray) -> np.ndarray:

@@ -132,10 +132,14 @@ class MechanicsSolver:
         if linear_solver not in LINEAR_SOLVERS:
             raise ValueError(f"linear_solver={linear_solver!r} is not one of {LINEAR_SOLVERS}")
         self.linear_solver = linear_solver
-        self.factor_cache = (
-            None if linear_solver == "plain" else FactorCache(cold_chord=linear_solver == "reuse")
-        )
         config = MechanicsConfig() if config is None else config
+        self.factor_cache = (
+            None
+            if linear_solver == "plain"
+            else FactorCache(
+                cold_chord=linear_solver == "reuse", backend=config.newton.factorization
+            )
+        )
         self.tmesh, self.config = tmesh, config
         tmesh.validate()
         missing = [r for r in tmesh.regions if r not in config.materials]

@@ -162,6 +162,16 @@ class MechanicsParticipant:
     def get_outputs(self) -> dict[str, np.ndarray]:  # noqa: D102
         return {"psi": self.psi.copy(), "u": self.u.copy()}
 
+    def cost_counters(self) -> dict[str, float]:
+        """Cumulative ``factorizations`` and ``factorization_time`` (s) of the solver."""
+        cache = getattr(self.solver, "factor_cache", None)
+        if cache is None:
+            return {}
+        return {
+            "factorizations": float(cache.factorizations),
+            "factorization_time": float(cache.factor_seconds),
+        }
+
     def save_state(self) -> Any:  # noqa: D102
         state = (self.rho.copy(), self.u.copy(), self.psi.copy())
         if self.warm_start == "state" and hasattr(self.solver, "factor_anchor"):
@@ -479,6 +489,17 @@ class FMUParticipant:
         for f, vr in {**self._out_vr, **self._extra_vr}.items():
             out[f] = self._get_reals(vr)
         return out
+
+    def cost_counters(self) -> dict[str, float]:
+        """The FMU's scalar cost counters (``factorizations``, ``factorization_time``).
+
+        Read when the FMU has them (Mechanics.fmu); an FMU without them gives {}.
+        """
+        names = [k for k in ("factorizations", "factorization_time") if k in self._byname]
+        if not names:
+            return {}
+        vr = [self._byname[k].valueReference for k in names]
+        return dict(zip(names, (float(x) for x in self._call("getReal", vr)), strict=True))
 
     def save_state(self) -> Any:  # noqa: D102
         if not self.can_save_state:

@@ -75,6 +75,8 @@ COUPLING_COLUMNS = (
     "psi_measure",
     "time_mechanics_s",
     "time_biology_s",
+    "factorizations",
+    "time_factorization_s",
     "residual_norms",
 )
 

@@ -624,7 +624,7 @@ class _Run:
                 dt=sc.time.dt,
                 output_times=tuple(x for x in sc.time.output_times if x > t0 + 1e-12),
             )
-            state = {"step": step0, "u_post": u_post}
+            state = {"step": step0, "u_post": u_post, "cost": _counters(mech)}
             dt = sc.time.dt
 
             def on_step(rec) -> None:
@@ -632,6 +632,9 @@ class _Run:
                 k = int(round((t_end - sc.time.t_start) / dt))
                 on_grid = abs(t_end - self.grid[min(k, self.n_steps)]) <= 1e-9 * max(1.0, dt)
                 ms = {m.split(":")[0]: v[-1] for m, v in rec.measures.items() if v}
+                cost = _counters(mech)
+                d_fact = [a - b for a, b in zip(cost, state["cost"], strict=True)]
+                state["cost"] = cost
                 self.coupling.append(
                     [
                         {
@@ -649,6 +652,8 @@ class _Run:
                             "psi_measure": ms.get("psi", float("nan")),
                             "time_mechanics_s": rec.time_in.get(mech.name, 0.0),
                             "time_biology_s": rec.time_in.get(bio.name, 0.0),
+                            "factorizations": d_fact[0],
+                            "time_factorization_s": d_fact[1],
                             "residual_norms": " ".join(f"{x:.6e}" for x in rec.residual_norms),
                         }
                     ]
@@ -733,12 +738,14 @@ class _Run:
             for k in range(step0 + 1, self.n_steps + 1):
                 t_prev, t = float(self.grid[k - 1]), float(self.grid[k])
                 t0 = _time.perf_counter()
+                cost0 = _counters(mech)
                 mech.set_inputs({"rho": rho})
                 try:
                     mech.do_step(t_prev, t - t_prev)
                 except StepDiscarded as exc:
                     raise StudyError(f"{unit}: mechanics failed at t={t:g}: {exc}") from exc
                 dt_mech = _time.perf_counter() - t0
+                d_fact = [a - b for a, b in zip(_counters(mech), cost0, strict=True)]
                 psi = np.asarray(mech.get_outputs()["psi"], dtype=float)
                 vm, st, outputs = probe(rho)
                 self.zones.append(
@@ -757,6 +764,8 @@ class _Run:
                             "retries": 0,
                             "time_mechanics_s": dt_mech,
                             "time_biology_s": 0.0,
+                            "factorizations": d_fact[0],
+                            "time_factorization_s": d_fact[1],
                         }
                     ]
                 )
@@ -1285,11 +1294,43 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
         it["total"] += int(r["iterations"])
         it["max"] = max(it["max"], int(r["iterations"]))
         it["steps"] += 1
+        cost = u.setdefault(
+            "cost", {"time_mechanics_s": 0.0, "factorizations": 0, "time_factorization_s": 0.0}
+        )
+        cost["time_mechanics_s"] += _number(r.get("time_mechanics_s"))
+        nf, tf = _number(r.get("factorizations")), _number(r.get("time_factorization_s"))
+        if np.isfinite(nf) and np.isfinite(tf):
+            cost["factorizations"] += int(round(nf))
+            cost["time_factorization_s"] += tf
     for u in units.values():
         it = u.get("iterations")
         if it and it["steps"]:
             it["mean"] = it["total"] / it["steps"]
+        cost = u.get("cost")
+        if cost and it and it["steps"] and cost["factorizations"]:
+            # the cost target of issue 8: mechanics time per step in units of one
+            # factorization of the same mesh, both measured in this run
+            one = cost["time_factorization_s"] / cost["factorizations"]
+            cost["mean_factorization_s"] = one
+            cost["factorizations_per_step"] = cost["factorizations"] / it["steps"]
+            cost["mechanics_per_step_in_factorizations"] = (
+                cost["time_mechanics_s"] / it["steps"] / one
+            )
     return {"units": units}
+
+
+def _number(x: Any) -> float:
+    """A CSV cell as a float (NaN if empty or not a number)."""
+    try:
+        return float(x)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def _counters(mech: Any) -> tuple[float, float]:
+    """Cumulative (factorizations, factorization seconds) of a mechanics participant."""
+    c = mech.cost_counters() if hasattr(mech, "cost_counters") else {}
+    return float(c.get("factorizations", np.nan)), float(c.get("factorization_time", np.nan))
 
 
 # --------------------------------------------------------------------------- entry points

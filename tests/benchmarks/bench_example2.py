@@ -54,7 +54,7 @@ import scipy.sparse.linalg as spla
 
 from mechanics.activities import load_at
 from mechanics.geometry import load_geometry
-from mechanics.newton import FactorCache
+from mechanics.newton import FactorCache, cholmod_available
 from mechanics.solver import MechanicsSolver
 from orchestrator.coupling import TimeConfig, run_coupled
 from orchestrator.monolithic import MonolithicConfig, MonolithicSolver
@@ -75,20 +75,40 @@ def peak_mb() -> float:
 
 
 def factor_time(solver: MechanicsSolver, rho: np.ndarray, plain: bool) -> dict[str, float]:
-    """Time of one factorization of the free-dof tangent at u = 0."""
+    """Times of one factorization of the free-dof tangent at u = 0, per backend.
+
+    ``yard`` is the factorization the solver's runs use (CHOLMOD with the ``fast``
+    extra, numeric only: the symbolic analysis is done once per mesh; else SuperLU).
+    """
     f = solver.free_dofs
     K = sp.csc_matrix(solver.tangent(np.zeros(solver.n_dofs), rho)[f][:, f])
-    out = {}
-    t0 = time.perf_counter()
-    cache = FactorCache()
-    cache.factor(K)
-    out["symmetric"] = time.perf_counter() - t0
-    out["lu_nnz"] = float(cache.lu.L.nnz + cache.lu.U.nnz)
     b = np.ones(K.shape[0])
+    out = {}
+    cache = FactorCache(backend="superlu")
+    t0 = time.perf_counter()
+    cache.factor(K)
+    out["superlu"] = time.perf_counter() - t0
+    out["lu_nnz"] = float(cache.lu.nnz)
     t0 = time.perf_counter()
     cache.solve(b)
-    out["solve"] = time.perf_counter() - t0
+    out["superlu_solve"] = time.perf_counter() - t0
     del cache
+    if cholmod_available():
+        cache = FactorCache(backend="cholmod", keep=1)
+        t0 = time.perf_counter()
+        cache.factor(K)
+        out["cholmod_first"] = time.perf_counter() - t0  # with the symbolic analysis
+        t0 = time.perf_counter()
+        cache.factor(K * 1.0)
+        out["cholmod"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cache.solve(b)
+        out["cholmod_solve"] = time.perf_counter() - t0
+        del cache
+    backend = solver.factor_cache.backend
+    out["backend"] = backend
+    out["yard"] = out[backend]
+    out["yard_solve"] = out[f"{backend}_solve"]
     if plain:
         t0 = time.perf_counter()
         spla.splu(K, permc_spec="MMD_AT_PLUS_A")
@@ -141,7 +161,11 @@ def one_variant(sc, variant: str, a, fmu_root: Path) -> dict:
         s_rep = solver if rep == 0 else MechanicsSolver(tmesh, sv.mechanics)
         mech = MechanicsParticipant(s_rep, load, rho0)
         bio = BiologyParticipant(sv.biology, rho0)
+        fc = s_rep.factor_cache
+        n0, t0f = fc.factorizations, fc.factor_seconds
         res_r, dts = coupled(sv, mech, bio, rho0, a.steps)
+        if rep == 0 or dts.sum() < out["inproc"].sum():
+            out["run_fact"] = (fc.factorizations - n0, fc.factor_seconds - t0f)
         if rep == 0 or dts.sum() < out["inproc"].sum():
             res, out["inproc"] = res_r, dts
         times = [float(dts.sum())]
@@ -259,20 +283,38 @@ def main(argv=None) -> int:
         f = r["fact"]
         ip, ip2 = per_step(r["inproc"])
         print(f"\n[{v}] {r['dofs']} displacement DOF + {r['N']} density DOF")
-        line = f"  one factorization (symmetric SuperLU): {f['symmetric']:.2f} s"
-        line += f", LU nnz {f['lu_nnz']:.3g}, one solve {f['solve']:.3f} s"
+        line = f"  one factorization, symmetric SuperLU: {f['superlu']:.2f} s"
+        line += f", LU nnz {f['lu_nnz']:.3g}, one solve {f['superlu_solve']:.3f} s"
         if "plain" in f:
             line += f"; with partial pivoting (spsolve's): {f['plain']:.2f} s"
         print(line)
+        if "cholmod" in f:
+            print(
+                f"  one factorization, CHOLMOD (numeric; symbolic analysis once per mesh): "
+                f"{f['cholmod']:.2f} s (first, with the analysis: {f['cholmod_first']:.2f} s), "
+                f"one solve {f['cholmod_solve']:.3f} s; SuperLU / CHOLMOD = "
+                f"{f['superlu'] / f['cholmod']:.1f}"
+            )
+        print(
+            f"  yardstick 'one factorization' = the runs' backend, {f['backend']}: "
+            f"{f['yard']:.2f} s"
+        )
+        if "run_fact" in r:
+            nf, tf = r["run_fact"]
+            print(
+                f"  factorizations in the in-process run: {nf} ({nf / len(r['inproc']):.2f} "
+                f"per step), {tf:.1f} s = {tf / max(nf, 1):.2f} s each (same run), "
+                f"{100 * tf / r['inproc'].sum():.0f} % of the run"
+            )
         its = int(r["iters"].sum())
         print(
             f"  in-process GS: {r['inproc'].sum() / its:.3f} s per coupling iteration "
-            f"({its} iterations), {r['inproc'].sum() / its / f['symmetric']:.2f} factorizations"
+            f"({its} iterations), {r['inproc'].sum() / its / f['yard']:.2f} factorizations"
         )
         print(
             f"  in-process GS: {ip:.2f} s/step (steps 2..: {ip2:.2f}), coupling iterations "
-            f"{r['iters'].tolist()}; per step / factorization = {ip / f['symmetric']:.2f} "
-            f"(steps 2..: {ip2 / f['symmetric']:.2f})"
+            f"{r['iters'].tolist()}; per step / factorization = {ip / f['yard']:.2f} "
+            f"(steps 2..: {ip2 / f['yard']:.2f})"
         )
         total_ip += ip2 if np.isfinite(ip2) else ip
         if "fmu" in r:
@@ -282,7 +324,7 @@ def main(argv=None) -> int:
                 f"{fm2:.2f}), coupling iterations "
                 f"{r['fmu_iters'].tolist()}; FMU / in-process = {fm / ip:.2f} "
                 f"(steps 2..: {fm2 / ip2:.2f}); per step / factorization = "
-                f"{fm / f['symmetric']:.2f}; max |rho_FMU - rho_inproc| = "
+                f"{fm / f['yard']:.2f}; max |rho_FMU - rho_inproc| = "
                 f"{r['fmu_vs_inproc_rho']:.2e} kg/m3 (FMU build {r['fmu_build']:.1f} s)"
             )
             total_fmu += fm2 if np.isfinite(fm2) else fm
