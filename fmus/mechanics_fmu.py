@@ -304,6 +304,11 @@ class Mechanics(VectorSlave):
             # the current one; an exact restore rebuilds at the anchor): keep one,
             # about 0.2 GB per factorization at the paper's size (state mode: 4)
             cache.keep = 1 if self.warm_start_latest else 4
+            # latest mode: factorize again after a slow solve (state mode: off, a
+            # restored step must repeat bit for bit)
+            from mechanics.newton import LATEST_REFRESH
+
+            cache.refresh = LATEST_REFRESH if self.warm_start_latest else 0
         sol = self._solve(latest)
         if not sol.newton.converged and latest is not None:
             sol = self._solve()

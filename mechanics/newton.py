@@ -86,6 +86,11 @@ class NewtonResult:
     factorizations: int = 0
 
 
+#: ``FactorCache.refresh`` of owners that start each solve from the latest solution and
+#: need no bit-identical repeats (``MechanicsParticipant(warm_start="latest")``,
+#: Mechanics.fmu with ``warm_start = 1``); chosen by measurement, see the README.
+LATEST_REFRESH = 4
+
 #: Factorization backends of :class:`FactorCache` (``NewtonConfig.factorization``).
 FACTORIZATIONS = ("auto", "cholmod", "superlu")
 
@@ -245,6 +250,15 @@ class FactorCache:
         than this factor is left to Anderson's second step instead of refactorizing.
     backend
         ``"auto"``, ``"cholmod"`` or ``"superlu"`` (above).
+    refresh
+        Across solves (0: off): a solve whose previous solve needed more than this
+        many iterations with a factorization made before it factorizes again at its
+        initial guess. The per-solve rule (``max_chord``) weighs a refactorization
+        against the rest of one solve only; inside a coupling loop a fresh
+        factorization also serves the next solves, so a stale one that makes every
+        solve slow is replaced. The decision depends on the previous solve, so an
+        owner that needs bit-identical repeats after restoring an older state keeps
+        it off (Mechanics.fmu with ``warm_start = 0``).
 
     Attributes
     ----------
@@ -255,6 +269,9 @@ class FactorCache:
         analysis when the pattern is new), for cost ratios measured in the same run.
     fallbacks
         Factorizations done by SuperLU although the backend is CHOLMOD.
+    stale_iterations
+        Iterations of the last solve made with a factorization from before that
+        solve (the ``refresh`` test).
     backend
         The backend in use (``"cholmod"`` or ``"superlu"``; ``"auto"`` resolved).
     context
@@ -273,6 +290,7 @@ class FactorCache:
         max_chord: float = 10.0,
         growth: float = 10.0,
         backend: str = "auto",
+        refresh: int = 0,
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -280,6 +298,8 @@ class FactorCache:
             raise ValueError(f"FactorCache keep={keep!r} must be >= 1")
         if anderson < 0:
             raise ValueError(f"FactorCache anderson={anderson!r} must be >= 0")
+        if refresh < 0:
+            raise ValueError(f"FactorCache refresh={refresh!r} must be >= 0")
         if backend not in FACTORIZATIONS:
             raise ValueError(f"FactorCache backend={backend!r} is not one of {FACTORIZATIONS}")
         if backend == "auto":
@@ -300,6 +320,8 @@ class FactorCache:
         self.factorizations = 0
         self.factor_seconds = 0.0
         self.fallbacks = 0
+        self.refresh = int(refresh)
+        self.stale_iterations = 0
         self.context: np.ndarray = np.zeros(0)
         self._lus: OrderedDict[bytes, tuple[_SuperLUFactor | _CholmodFactor, tuple]] = OrderedDict()
         self._key: bytes | None = None
@@ -512,10 +534,17 @@ def _newton_run(
     acc = _Anderson(cache.anderson if chord else 0)
     best_u, best_res = None, np.inf
     newton_step = False  # the last increment used a factorization made at its start
+    # refresh across solves: the previous solve needed many iterations with an old
+    # factorization, so factorize again at the initial guess
+    refresh = bool(
+        chord and cache.lu is not None and cache.refresh and cache.stale_iterations > cache.refresh
+    )
+    stale = 0  # iterations of this run with a factorization made before the run
+    fresh = False  # a factorization was made in this run
     for it in range(cfg.max_iter + 1):
         K = None
         try:
-            if chord and cache.lu is not None:
+            if chord and cache.lu is not None and not (refresh and it == 0):
                 r = residual(u, s)
             else:
                 r, K = evaluate(u, s)
@@ -538,6 +567,8 @@ def _newton_run(
                 or res <= cfg.atol
             )
             if res <= tol and inc_ok:
+                if fast:
+                    cache.stale_iterations = 0 if fresh else stale
                 return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
             if (
                 cfg.forcing > 0.0
@@ -545,12 +576,16 @@ def _newton_run(
                 and res <= cfg.forcing * res_hist[0]
                 and inc_hist[-1] <= cfg.forcing * _norm(u[free] - u_start_free)
             ):
+                if fast:
+                    cache.stale_iterations = 0 if fresh else stale
                 return u, True, res_hist, inc_hist, f"converged (forcing) in {it} iteration(s)"
             floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
             if it >= 2 and inc_hist[-1] <= floor:
                 # The increment is at round-off: no further progress is possible (the
                 # residual floor of a finite-strain formulation is ~eps * mu * area).
                 if res <= 1e3 * tol + 1e-6 * res_hist[0]:
+                    if fast:
+                        cache.stale_iterations = 0 if fresh else stale
                     return (
                         u,
                         True,
@@ -583,6 +618,9 @@ def _newton_run(
                 newton_step = K is not None
                 if newton_step:
                     cache.factor(K, u)
+                    fresh = True
+                elif not fresh:
+                    stale += 1
                 du = cache.solve(-rf)
                 if chord:
                     du = acc.step(u[free], du)

@@ -146,3 +146,39 @@ def test_cholmod_restore_by_anchor_repeats_a_solve_bit_for_bit():
     other.set_factor_anchor(anchor)
     c = other.solve(rho * 1.01, 5.0, -60.0, u0=first.u)
     assert np.array_equal(a.u, c.u)
+
+
+def test_refresh_factorizes_again_after_a_slow_solve_and_gives_the_same_solution():
+    plain = MechanicsSolver(
+        mixed_mesh(8, 4),
+        MechanicsConfig(thickness=1.0, newton=NewtonConfig(rtol=1e-10, atol=0.0)),
+        linear_solver="plain",
+    )
+    fast = {k: _solver("auto") for k in ("off", "on")}
+    fast["on"].factor_cache.refresh = 1
+    rho = nonuniform_density(plain)
+    u = {k: None for k in ("plain", "off", "on")}
+    stale = []
+    for k in range(8):
+        rho_k = rho * (1.0 + 0.05 * k)  # the density drifts: the first factorization ages
+        ref = plain.solve(rho_k, 6.0, -60.0, u0=u["plain"])
+        u["plain"] = ref.u
+        for name, s in fast.items():
+            before = s.factor_cache.stale_iterations
+            sol = s.solve(rho_k, 6.0, -60.0, u0=u[name])
+            assert sol.newton.converged, sol.newton.message
+            u[name] = sol.u
+            np.testing.assert_allclose(sol.u, ref.u, rtol=0, atol=1e-8 * np.abs(ref.u).max())
+            if name == "on" and k > 0 and before > 1:
+                # the previous solve needed > refresh iterations with an old factorization:
+                # this one factorized at its initial guess
+                assert sol.newton.factorizations >= 1
+                stale.append(before)
+    assert stale, "the drifting density never made a solve slow: the test tests nothing"
+    on, off = fast["on"].factor_cache, fast["off"].factor_cache
+    assert on.factorizations > off.factorizations
+
+
+def test_refresh_must_be_non_negative():
+    with pytest.raises(ValueError, match="refresh"):
+        FactorCache(refresh=-1)
