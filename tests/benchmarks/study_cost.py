@@ -1,0 +1,127 @@
+"""Cost figures of finished growth-study runs (``bone-cosim run`` output directories).
+
+Reads each run's ``coupling.csv`` (per step: coupling iterations, time in the
+mechanics, factorizations and their wall time, all measured in that run) and
+``scenario.toml`` (mesh size), and prints per femur:
+
+- mechanics time per step and per coupling iteration,
+- factorizations per step and the mean time of one factorization *in the same run*,
+- the issue-8 cost ratio: mechanics time per step / one factorization,
+
+and, given runs at several mesh sizes, the fitted exponent of mechanics time per step
+against the number of DOF (displacement + density), per femur.
+
+Usage::
+
+    bone-cosim run example2 --set geometry.size=coarse --out runs/coarse -q
+    bone-cosim run example2 --set geometry.size=medium --out runs/medium -q
+    bone-cosim run example2 --set geometry.size=paper  --out runs/paper  -q
+    python tests/benchmarks/study_cost.py runs/coarse runs/medium runs/paper
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from orchestrator.results import read_csv
+from orchestrator.scenario import load_scenario
+
+
+def _dofs(sc, variant: str) -> int:
+    """Displacement DOF (P2, 2 per node) + density DOF (bone vertices) of a femur mesh."""
+    from mechanics.geometry import load_geometry
+    from mechanics.solver import MechanicsSolver
+
+    sv = replace(sc, geometry=replace(sc.geometry, variant=variant))
+    s = MechanicsSolver(load_geometry(sv.geometry), sv.mechanics)
+    return int(s.n_dofs + s.n_coupling)
+
+
+def run_cost(out: Path) -> list[dict]:
+    """Per femur cost figures of one run directory."""
+    sc = load_scenario(out / "scenario.toml")
+    rows = read_csv(out / "coupling.csv")
+    summary = (
+        json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
+    )
+    res = []
+    for variant in sc.variants:
+        r = [x for x in rows if x["femur"] == variant and x["activity"] == "growth"]
+        if not r:
+            continue
+        steps = len(r)
+        its = sum(int(x["iterations"]) for x in r)
+        mech = sum(float(x["time_mechanics_s"]) for x in r)
+        nf = [x.get("factorizations") for x in r]
+        tf = [x.get("time_factorization_s") for x in r]
+        have = all(isinstance(v, int | float) for v in nf + tf)
+        n_fact = int(round(sum(nf))) if have else None
+        t_fact = float(sum(tf)) if have else None
+        one = t_fact / n_fact if have and n_fact else None
+        res.append(
+            {
+                "run": str(out),
+                "size": sc.geometry.size,
+                "femur": variant,
+                "dofs": _dofs(sc, variant),
+                "steps": steps,
+                "iterations": its,
+                "mech_s": mech,
+                "mech_per_step": mech / steps,
+                "mech_per_iteration": mech / its,
+                "factorizations": n_fact,
+                "one_factorization_s": one,
+                "ratio": (mech / steps / one) if one else None,
+                "run_time_s": summary.get("run_time_s"),
+            }
+        )
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    a = ap.parse_args(argv)
+    all_rows = []
+    for out in a.runs:
+        rows = run_cost(out)
+        all_rows += rows
+        for c in rows:
+            line = (
+                f"{c['run']}: {c['femur']} {c['size']}, {c['dofs']} DOF, {c['steps']} steps, "
+                f"{c['iterations'] / c['steps']:.2f} coupling it/step; mechanics "
+                f"{c['mech_s']:.1f} s = {c['mech_per_step']:.3f} s/step, "
+                f"{c['mech_per_iteration']:.3f} s/iteration"
+            )
+            if c["factorizations"] is not None:
+                line += (
+                    f"; {c['factorizations']} factorizations "
+                    f"({c['factorizations'] / c['steps']:.2f}/step)"
+                )
+            if c["ratio"] is not None:
+                line += (
+                    f", one factorization {c['one_factorization_s']:.3f} s (same run); "
+                    f"mechanics per step = {c['ratio']:.2f} factorizations"
+                )
+            if c["run_time_s"] is not None:
+                line += f"; run {c['run_time_s']:.0f} s"
+            print(line)
+    for femur in sorted({c["femur"] for c in all_rows}):
+        pts = sorted({(c["dofs"], c["mech_per_step"]) for c in all_rows if c["femur"] == femur})
+        if len(pts) >= 2:
+            x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+            k = np.polyfit(x, y, 1)[0]
+            print(
+                f"{femur}: mechanics time per step ~ DOF^{k:.2f} "
+                f"({', '.join(f'{d} DOF {t:.3f} s' for d, t in pts)})"
+            )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
