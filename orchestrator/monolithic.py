@@ -16,17 +16,6 @@ assembled with :func:`scipy.sparse.bmat` and solved by sparse LU (SuperLU). The
 predictor is one staggered pass (mechanics at the old density, then the
 biology step), which keeps the finite-strain Newton inside its basin on the
 first step; a backtracking line search on the scaled residual guards the rest.
-
-Where the line search fails (no decrease down to a step of 1e-3: near-singular
-mechanics tangents where the density has dropped to ``rho_min``, and the kinks of
-the density update at its bounds), the iteration is an *elimination step*: the
-density part of the same Newton direction is taken, and the displacement is
-re-solved by the mechanics Newton at the new density, started from the Newton
-prediction ``u + du`` (nonlinear elimination of ``u``: Newton on the reduced
-equation ``r(rho, psi(u(rho))) = 0`` with the exact coupled Jacobian, since at
-mechanical equilibrium the density part of the block solve is the reduced Newton
-step). The density step is halved until the biology residual decreases (at most 12
-times). ``MonolithicStep.eliminations`` counts these iterations.
 :func:`jacobian_block_errors` checks every block against central finite
 differences.
 """
@@ -69,9 +58,6 @@ class MonolithicConfig:
         Also converged when the residual is within 1000 ``tol`` (round-off floor
         of the mechanics residual) and the relative increments of ``u`` and
         ``rho / rho_ref`` are below this.
-    elimination
-        Elimination steps (module docstring): ``"fallback"`` (default) where the
-        line search fails, ``"always"`` every iteration, ``"never"``.
     """
 
     tol: float = 1e-10
@@ -79,14 +65,8 @@ class MonolithicConfig:
     predictor: str = "staggered"
     line_search: bool = True
     increment_tol: float = 1e-12
-    elimination: str = "fallback"
 
     def __post_init__(self) -> None:
-        if self.elimination not in ("fallback", "always", "never"):
-            raise MonolithicConfigError(
-                f"monolithic elimination={self.elimination!r} is not 'fallback', 'always' "
-                "or 'never'"
-            )
         if not (self.tol > 0):
             raise MonolithicConfigError(f"monolithic tol={self.tol!r} must be > 0")
         if self.max_iter < 1:
@@ -113,8 +93,6 @@ class MonolithicStep:
         Scaled residual norm before each iteration and after the last.
     converged
         Whether the tolerance was met.
-    eliminations
-        Iterations done as elimination steps (the line search had failed).
     """
 
     u: np.ndarray
@@ -123,7 +101,6 @@ class MonolithicStep:
     iterations: int
     residual_norms: tuple[float, ...]
     converged: bool
-    eliminations: int = 0
 
 
 class MonolithicSolver:
@@ -238,44 +215,31 @@ class MonolithicSolver:
         Ru, rb = self.residuals(u, rho, H, force, angle)
         norms = [self._norm(Ru, rb, force)]
         converged = norms[-1] < cfg.tol
-        it = eliminations = 0
+        it = 0
         while not converged and it < cfg.max_iter:
             it += 1
             J = self.jacobian(u, rho, H)
             dz = _solve(J, -np.concatenate([Ru, rb]))
             if not np.all(np.isfinite(dz)):
                 raise MonolithicError(f"monolithic step t={t:g}, H={H:g}: singular Jacobian")
-            found = None
-            if cfg.elimination == "always":
-                found = self._eliminate(u, rho, dz, H, force, angle)
-            if found is None:
-                s = 1.0
-                for _ in range(12):
-                    u_try = u.copy()
-                    u_try[self.free] += s * dz[:nf]
-                    rho_try = rho + s * dz[nf:]
-                    try:
-                        Ru_t, rb_t = self.residuals(u_try, rho_try, H, force, angle)
-                        n_t = self._norm(Ru_t, rb_t, force)
-                    except (ArithmeticError, ValueError):
-                        n_t = np.inf
-                    decrease = bool(np.isfinite(n_t) and n_t < norms[-1])
-                    if not cfg.line_search or decrease or s < 1e-3:
-                        break
-                    s *= 0.5
-                if cfg.elimination == "fallback" and cfg.line_search and not decrease:
-                    found = self._eliminate(u, rho, dz, H, force, angle)
-            if found is not None:
-                u_try, rho_try, Ru_t, rb_t, s = found
-                n_t = self._norm(Ru_t, rb_t, force)
-                eliminations += 1
-            # converged by residual, or by a round-off-sized increment near the tolerance
-            du = np.linalg.norm(u_try[self.free] - u[self.free]) / max(
-                float(np.linalg.norm(u_try[self.free])), 1e-300
-            )
-            dr = np.linalg.norm(rho_try - rho) / self.rho_ref
+            s = 1.0
+            for _ in range(12):
+                u_try = u.copy()
+                u_try[self.free] += s * dz[:nf]
+                rho_try = rho + s * dz[nf:]
+                try:
+                    Ru_t, rb_t = self.residuals(u_try, rho_try, H, force, angle)
+                    n_t = self._norm(Ru_t, rb_t, force)
+                except (ArithmeticError, ValueError):
+                    n_t = np.inf
+                if not cfg.line_search or (np.isfinite(n_t) and n_t < norms[-1]) or s < 1e-3:
+                    break
+                s *= 0.5
             u, rho, Ru, rb = u_try, rho_try, Ru_t, rb_t
             norms.append(n_t)
+            # converged by residual, or by a round-off-sized increment near the tolerance
+            du = np.linalg.norm(s * dz[:nf]) / max(float(np.linalg.norm(u[self.free])), 1e-300)
+            dr = np.linalg.norm(s * dz[nf:]) / self.rho_ref
             converged = n_t < cfg.tol or (n_t < 1e3 * cfg.tol and max(du, dr) < cfg.increment_tol)
         if not converged:
             raise MonolithicError(
@@ -291,34 +255,7 @@ class MonolithicSolver:
             iterations=it,
             residual_norms=tuple(norms),
             converged=True,
-            eliminations=eliminations,
         )
-
-    def _eliminate(self, u, rho, dz, H, force, angle):
-        """Elimination step (module docstring): density step, displacement re-solved.
-
-        Returns ``(u, rho, Ru, rb, s)`` with the biology residual decreased, or None.
-        """
-        nf = self.free.size
-        rb0 = float(
-            np.linalg.norm(self._res(rho, self.rho, self.solver.psi_nodal(u), H, self.params))
-        )
-        s = 1.0
-        for _ in range(12):
-            rho_try = rho + s * dz[nf:]
-            u0 = u.copy()
-            u0[self.free] += s * dz[:nf]
-            try:
-                sol = self.solver.solve(rho_try, force, angle_deg=angle, u0=u0)
-            except (ArithmeticError, ValueError):
-                sol = None
-            if sol is not None and sol.newton.converged:
-                u_try = np.asarray(sol.u, dtype=float)
-                Ru_t, rb_t = self.residuals(u_try, rho_try, H, force, angle)
-                if float(np.linalg.norm(rb_t)) < rb0:
-                    return u_try, rho_try, Ru_t, rb_t, s
-            s *= 0.5
-        return None
 
 
 def _solve(J: sp.csc_matrix, b: np.ndarray, rtol: float = 1e-6) -> np.ndarray:

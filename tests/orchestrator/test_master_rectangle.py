@@ -16,8 +16,6 @@ from mechanics.solver import MechanicsSolver
 from orchestrator.convergence import ConvergenceMeasure
 from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
 from orchestrator.monolithic import (
-    MonolithicConfig,
-    MonolithicConfigError,
     MonolithicSolver,
     jacobian_block_errors,
     run_monolithic,
@@ -99,31 +97,6 @@ def test_monolithic_newton_converges_quadratically(solver):
     assert pairs, r
     for a, b in pairs:
         assert b <= 10.0 * a**2, r
-
-
-def test_elimination_steps_converge_to_the_monolithic_solution(solver):
-    """Every iteration an elimination step (density step, u re-solved): same solution."""
-    rho0 = np.full(solver.n_coupling, RHO_REF)
-    plain = MonolithicSolver(solver, PARAMS, load, rho0, config=MonolithicConfig(tol=1e-10))
-    elim = MonolithicSolver(
-        solver, PARAMS, load, rho0, config=MonolithicConfig(tol=1e-10, elimination="always")
-    )
-    for t in (0.0, 0.1, 0.2):
-        a, b = plain.advance(t, 0.1), elim.advance(t, 0.1)
-        assert a.eliminations == 0
-        # (the last iteration may be a plain step: at round-off the biology residual
-        # cannot decrease further, and an elimination step requires it to)
-        assert b.iterations - 1 <= b.eliminations <= b.iterations and b.eliminations >= 1
-        np.testing.assert_allclose(b.rho, a.rho, rtol=0, atol=1e-8 * RHO_REF)
-        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-7 * np.abs(a.u).max())
-    # Newton on the reduced equation: the residual falls superlinearly
-    r = np.array(b.residual_norms)
-    assert r[-1] < 1e-10 and b.iterations <= 6, r
-
-
-def test_bad_elimination_setting_is_named():
-    with pytest.raises(MonolithicConfigError, match="elimination='sometimes'"):
-        MonolithicConfig(elimination="sometimes")
 
 
 @pytest.mark.parametrize(
