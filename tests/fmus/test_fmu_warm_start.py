@@ -251,3 +251,25 @@ def test_state_defers_the_post_processing_and_restores_it(open_fmu):
         assert z["pending.rho"].size == 0
     a.slave.freeFMUstate(again)
     a.slave.freeFMUstate(state)
+
+
+# ---------------------------------------------------------------- cost counters
+def test_factorization_counters_count_and_are_not_rolled_back(open_fmu):
+    m = open_fmu("Mechanics", "counters")
+    v = {x.name: x for x in m.md.modelVariables}
+    for name in ("factorizations", "factorization_time"):
+        assert (v[name].type, v[name].causality) == ("Real", "output")
+    n = len(m.array_vrs("rho"))
+    init_mechanics(m, STATE, rho=rho_field(n), load=600.0)
+    n0, t0 = m.get(["factorizations", "factorization_time"])
+    assert n0 >= 1 and t0 > 0.0  # the initial cold solve factorized
+    state = m.slave.getFMUstate()
+    m.set(load=1800.0)
+    m.set_array("rho", rho_field(n, 1.3))
+    m.slave.doStep(0.0, 0.05)
+    n1, t1 = m.get(["factorizations", "factorization_time"])
+    assert n1 > n0 and t1 > t0  # a large change of density and load: refactorized
+    m.slave.setFMUstate(state)  # a restore does not roll the cost counters back
+    n2, t2 = m.get(["factorizations", "factorization_time"])
+    assert n2 >= n1 and t2 >= t1
+    m.slave.freeFMUstate(state)

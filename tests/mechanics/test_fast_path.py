@@ -5,13 +5,26 @@ import pytest
 from mech_helpers import mixed_mesh, nonuniform_density
 
 from mechanics.config import MechanicsConfig, NewtonConfig
+from mechanics.newton import cholmod_available
 from mechanics.solver import MechanicsSolver
 
 
+#: every test of this module runs with both factorization backends of the fast path
+#: (CHOLMOD only where cvxopt is installed, as in CI through the ``test`` extra)
+BACKENDS = ["superlu"] + (["cholmod"] if cholmod_available() else [])
+_BACKEND = {"name": "auto"}
+
+
+@pytest.fixture(autouse=True, params=BACKENDS)
+def backend(request):
+    _BACKEND["name"] = request.param
+    yield request.param
+    _BACKEND["name"] = "auto"
+
+
 def _pair(**newton):
-    cfg = MechanicsConfig(
-        thickness=1.0, newton=NewtonConfig(**{"rtol": 1e-10, "atol": 0.0, **newton})
-    )
+    newton = {"rtol": 1e-10, "atol": 0.0, "factorization": _BACKEND["name"], **newton}
+    cfg = MechanicsConfig(thickness=1.0, newton=NewtonConfig(**newton))
     mesh = mixed_mesh(8, 4)
     return MechanicsSolver(mesh, cfg, linear_solver="plain"), MechanicsSolver(mesh, cfg)
 

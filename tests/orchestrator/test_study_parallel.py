@@ -87,6 +87,26 @@ def test_two_jobs_give_the_sequential_result(sequential, parallel):
         assert (out / f"{v}.pvd").is_file() and (out / "state" / f"{v}.npz").is_file()
 
 
+def test_cost_columns_count_the_factorizations_of_each_step(sequential):
+    """coupling.csv and summary.json carry the mechanics' factorizations of the same run."""
+    rows = read_csv(sequential / "coupling.csv")
+    s = json.loads((sequential / "summary.json").read_text())
+    for v in ("hf", "fp"):
+        r = [x for x in rows if x["femur"] == v]
+        n = [x["factorizations"] for x in r]
+        t = [x["time_factorization_s"] for x in r]
+        assert all(isinstance(k, int | float) and k >= 0 for k in n + t), (n, t)
+        assert n[0] >= 1  # the first step starts cold: at least one factorization
+        cost = s["units"][v]["cost"]
+        assert cost["factorizations"] == round(sum(n))
+        assert cost["time_factorization_s"] == pytest.approx(sum(t))
+        assert cost["time_mechanics_s"] == pytest.approx(sum(x["time_mechanics_s"] for x in r))
+        one = cost["time_factorization_s"] / cost["factorizations"]
+        assert cost["mechanics_per_step_in_factorizations"] == pytest.approx(
+            cost["time_mechanics_s"] / len(r) / one
+        )
+
+
 def _checkpoint_step(out: Path, unit: str) -> int:
     import numpy as np
 
