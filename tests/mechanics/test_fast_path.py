@@ -8,7 +8,6 @@ from mechanics.config import MechanicsConfig, NewtonConfig
 from mechanics.newton import cholmod_available
 from mechanics.solver import MechanicsSolver
 
-
 #: every test of this module runs with both factorization backends of the fast path
 #: (CHOLMOD only where cvxopt is installed, as in CI through the ``test`` extra)
 BACKENDS = ["superlu"] + (["cholmod"] if cholmod_available() else [])
