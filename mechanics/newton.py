@@ -129,7 +129,7 @@ class _CholmodFactor:
 
     def __init__(self, F, pattern: _CholmodPattern) -> None:
         self.F, self.pattern = F, pattern
-        self.nnz = pattern.nnz_factor
+        self.nnz = None  # not reported by cvxopt
 
     def solve(self, b: np.ndarray) -> np.ndarray:
         from cvxopt import cholmod, matrix
@@ -172,7 +172,6 @@ class _CholmodPattern:
             raise RuntimeError("cvxopt reordered the tangent pattern")
         self.perm = amd.order(self.A)
         self.free: list = []  # recycled factor objects
-        self.nnz_factor = 0
 
     def matches(self, K: sp.csc_matrix) -> bool:
         return np.array_equal(K.indptr, self.indptr) and np.array_equal(K.indices, self.indices)
@@ -338,7 +337,7 @@ class FactorCache:
 
     @property
     def lu(self) -> _SuperLUFactor | _CholmodFactor | None:
-        """The current factorization (None: none selected); ``.solve(b)``, ``.nnz``."""
+        """The current factorization (None: none selected); ``.solve(b)``, ``.kind``."""
         entry = self._lus.get(self._key) if self._key is not None else None
         return None if entry is None else entry[0]
 

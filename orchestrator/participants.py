@@ -110,7 +110,10 @@ class MechanicsParticipant:
         computed, also across a rollback: fewer Newton iterations inside a
         coupling loop; the result differs only within the Newton tolerance) or
         ``"state"`` (the displacement of the current state, exactly what an FMU
-        rolled back by FMU state does).
+        rolled back by FMU state does). ``"latest"`` also turns on the refresh rule
+        of the solver's factorization cache (``FactorCache.refresh =``
+        :data:`mechanics.newton.LATEST_REFRESH`), ``"state"`` turns it off, as
+        Mechanics.fmu does with ``warm_start``.
     """
 
     inputs = ("rho",)
