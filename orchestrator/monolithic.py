@@ -30,6 +30,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+#: Consecutive iterations without decrease after which a Newton run counts as failed
+#: (with ``MonolithicConfig.continuation``: the continuation takes over).
+STALL = 3
+
 
 class MonolithicError(RuntimeError):
     """The monolithic Newton failed (names the step and the residuals)."""
@@ -58,6 +62,11 @@ class MonolithicConfig:
         Also converged when the residual is within 1000 ``tol`` (round-off floor
         of the mechanics residual) and the relative increments of ``u`` and
         ``rho / rho_ref`` are below this.
+    continuation
+        If Newton fails on a step, solve the step's equations again with the biology
+        step ``h = f H`` for ``f`` rising to 1 (0.25, then doubled increments, halved
+        on failure down to 1/64), each level started from the last one's solution;
+        the last level is the step's own equation.
     """
 
     tol: float = 1e-10
@@ -65,6 +74,7 @@ class MonolithicConfig:
     predictor: str = "staggered"
     line_search: bool = True
     increment_tol: float = 1e-12
+    continuation: bool = True
 
     def __post_init__(self) -> None:
         if not (self.tol > 0):
@@ -93,6 +103,8 @@ class MonolithicStep:
         Scaled residual norm before each iteration and after the last.
     converged
         Whether the tolerance was met.
+    continuation_levels
+        Levels of the continuation in the biology step (0: plain Newton converged).
     """
 
     u: np.ndarray
@@ -101,6 +113,7 @@ class MonolithicStep:
     iterations: int
     residual_norms: tuple[float, ...]
     converged: bool
+    continuation_levels: int = 0
 
 
 class MonolithicSolver:
@@ -211,36 +224,28 @@ class MonolithicSolver:
                     self._step(self.rho, self.solver.psi_nodal(u), H, self.params).rho,
                     dtype=float,
                 ).copy()
-        nf = self.free.size
-        Ru, rb = self.residuals(u, rho, H, force, angle)
-        norms = [self._norm(Ru, rb, force)]
-        converged = norms[-1] < cfg.tol
-        it = 0
-        while not converged and it < cfg.max_iter:
-            it += 1
-            J = self.jacobian(u, rho, H)
-            dz = _solve(J, -np.concatenate([Ru, rb]))
-            if not np.all(np.isfinite(dz)):
-                raise MonolithicError(f"monolithic step t={t:g}, H={H:g}: singular Jacobian")
-            s = 1.0
-            for _ in range(12):
-                u_try = u.copy()
-                u_try[self.free] += s * dz[:nf]
-                rho_try = rho + s * dz[nf:]
-                try:
-                    Ru_t, rb_t = self.residuals(u_try, rho_try, H, force, angle)
-                    n_t = self._norm(Ru_t, rb_t, force)
-                except (ArithmeticError, ValueError):
-                    n_t = np.inf
-                if not cfg.line_search or (np.isfinite(n_t) and n_t < norms[-1]) or s < 1e-3:
-                    break
-                s *= 0.5
-            u, rho, Ru, rb = u_try, rho_try, Ru_t, rb_t
-            norms.append(n_t)
-            # converged by residual, or by a round-off-sized increment near the tolerance
-            du = np.linalg.norm(s * dz[:nf]) / max(float(np.linalg.norm(u[self.free])), 1e-300)
-            dr = np.linalg.norm(s * dz[nf:]) / self.rho_ref
-            converged = n_t < cfg.tol or (n_t < 1e3 * cfg.tol and max(du, dr) < cfg.increment_tol)
+        u_pred = u.copy()  # the mechanics at the old density and the new load
+        u, rho, norms, it, converged = self._newton(u, rho, t, H, force, angle)
+        levels = 0
+        if not converged and cfg.continuation:
+            # continuation in the biology step: solve the step's equations with the
+            # biology step h = f H for f rising to 1 (h = H is the step's own equation),
+            # each level started from the previous one's solution
+            u_c, rho_c = u_pred, self.rho.copy()
+            f_done, df = 0.0, 0.25
+            while f_done < 1.0 and df >= 1.0 / 64.0:
+                f = min(1.0, f_done + df)
+                u_n, rho_n, nrm, k, ok = self._newton(u_c, rho_c, t, f * H, force, angle)
+                it += k
+                norms += nrm
+                if ok:
+                    u_c, rho_c, f_done, levels = u_n, rho_n, f, levels + 1
+                    df = min(2.0 * df, 1.0 - f_done) if f_done < 1.0 else df
+                else:
+                    df *= 0.5
+            converged = f_done >= 1.0
+            if converged:
+                u, rho = u_c, rho_c
         if not converged:
             raise MonolithicError(
                 f"monolithic Newton did not converge at t={t + H:g} (H={H:g}) in {it} "
@@ -255,7 +260,59 @@ class MonolithicSolver:
             iterations=it,
             residual_norms=tuple(norms),
             converged=True,
+            continuation_levels=levels,
         )
+
+    def _newton(self, u, rho, t, H, force, angle):
+        """Newton with line search on the step's equations with biology step ``H``.
+
+        Returns ``(u, rho, scaled residual norms, iterations, converged)``.
+        """
+        cfg = self.config
+        nf = self.free.size
+        u, rho = u.copy(), rho.copy()
+        try:
+            Ru, rb = self.residuals(u, rho, H, force, angle)
+        except (ArithmeticError, ValueError):
+            return u, rho, [np.inf], 0, False
+        norms = [self._norm(Ru, rb, force)]
+        converged = norms[-1] < cfg.tol
+        it = stalled = 0
+        while not converged and it < cfg.max_iter:
+            it += 1
+            J = self.jacobian(u, rho, H)
+            dz = _solve(J, -np.concatenate([Ru, rb]))
+            if not np.all(np.isfinite(dz)):
+                raise MonolithicError(f"monolithic step t={t:g}, H={H:g}: singular Jacobian")
+            s = 1.0
+            Ru_t = rb_t = None
+            for _ in range(12):
+                u_try = u.copy()
+                u_try[self.free] += s * dz[:nf]
+                rho_try = rho + s * dz[nf:]
+                try:
+                    Ru_t, rb_t = self.residuals(u_try, rho_try, H, force, angle)
+                    n_t = self._norm(Ru_t, rb_t, force)
+                except (ArithmeticError, ValueError):
+                    n_t = np.inf
+                if not cfg.line_search or (np.isfinite(n_t) and n_t < norms[-1]) or s < 1e-3:
+                    break
+                s *= 0.5
+            if not np.isfinite(n_t):  # no admissible state along the direction
+                norms.append(n_t)
+                return u, rho, norms, it, False
+            # stalled: the line search found no decrease (it takes the last short step)
+            # STALL times in a row; the continuation does better than more iterations
+            stalled = stalled + 1 if n_t >= norms[-1] else 0
+            u, rho, Ru, rb = u_try, rho_try, Ru_t, rb_t
+            norms.append(n_t)
+            if stalled >= STALL and cfg.continuation:
+                return u, rho, norms, it, False
+            # converged by residual, or by a round-off-sized increment near the tolerance
+            du = np.linalg.norm(s * dz[:nf]) / max(float(np.linalg.norm(u[self.free])), 1e-300)
+            dr = np.linalg.norm(s * dz[nf:]) / self.rho_ref
+            converged = n_t < cfg.tol or (n_t < 1e3 * cfg.tol and max(du, dr) < cfg.increment_tol)
+        return u, rho, norms, it, converged
 
 
 def _solve(J: sp.csc_matrix, b: np.ndarray, rtol: float = 1e-6) -> np.ndarray:

@@ -16,6 +16,8 @@ from mechanics.solver import MechanicsSolver
 from orchestrator.convergence import ConvergenceMeasure
 from orchestrator.coupling import CouplingConfig, TimeConfig, run_coupled
 from orchestrator.monolithic import (
+    MonolithicConfig,
+    MonolithicError,
     MonolithicSolver,
     jacobian_block_errors,
     run_monolithic,
@@ -97,6 +99,34 @@ def test_monolithic_newton_converges_quadratically(solver):
     assert pairs, r
     for a, b in pairs:
         assert b <= 10.0 * a**2, r
+
+
+def test_continuation_in_the_biology_step_solves_a_step_plain_newton_cannot(solver):
+    """A long step (H = 1) with only 4 Newton iterations allowed: plain Newton fails, the
+    continuation h = f H (f -> 1) reaches the solution of the step's own equations."""
+    rho0 = np.full(solver.n_coupling, RHO_REF)
+    ref = MonolithicSolver(solver, PARAMS, load, rho0, config=MonolithicConfig(tol=1e-10))
+    ref.advance(0.0, 0.1)
+    start = ref.save_state()
+    a = ref.advance(0.1, 1.0)
+    assert a.continuation_levels == 0 and a.iterations > 4
+    for cont in (False, True):
+        m = MonolithicSolver(
+            solver,
+            PARAMS,
+            load,
+            rho0,
+            config=MonolithicConfig(tol=1e-9, max_iter=4, continuation=cont),
+        )
+        m.restore_state(start)
+        if not cont:
+            with pytest.raises(MonolithicError, match="did not converge"):
+                m.advance(0.1, 1.0)
+            continue
+        b = m.advance(0.1, 1.0)
+        assert b.continuation_levels >= 2
+        np.testing.assert_allclose(b.rho, a.rho, rtol=0, atol=1e-7 * RHO_REF)
+        np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-6 * np.abs(a.u).max())
 
 
 @pytest.mark.parametrize(
