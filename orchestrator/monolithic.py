@@ -100,7 +100,8 @@ class MonolithicStep:
     iterations
         Newton iterations.
     residual_norms
-        Scaled residual norm before each iteration and after the last.
+        Scaled residual norm before each iteration and after the last (with the
+        continuation: those of the plain attempt, then of each level in turn).
     converged
         Whether the tolerance was met.
     continuation_levels
@@ -226,7 +227,7 @@ class MonolithicSolver:
                 ).copy()
         u_pred = u.copy()  # the mechanics at the old density and the new load
         u, rho, norms, it, converged = self._newton(u, rho, t, H, force, angle)
-        levels = 0
+        levels, f_done = 0, None
         if not converged and cfg.continuation:
             # continuation in the biology step: solve the step's equations with the
             # biology step h = f H for f rising to 1 (h = H is the step's own equation),
@@ -247,9 +248,14 @@ class MonolithicSolver:
             if converged:
                 u, rho = u_c, rho_c
         if not converged:
+            cont = (
+                ""
+                if f_done is None
+                else f"; the continuation in the biology step reached h = {f_done:.3g} H"
+            )
             raise MonolithicError(
                 f"monolithic Newton did not converge at t={t + H:g} (H={H:g}) in {it} "
-                f"iterations: scaled residuals {norms}"
+                f"iterations{cont}: scaled residuals {norms}"
             )
         self.u, self.rho = u, rho
         self.psi = np.asarray(self.solver.psi_nodal(u), dtype=float)

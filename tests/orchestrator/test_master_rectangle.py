@@ -127,6 +127,11 @@ def test_continuation_in_the_biology_step_solves_a_step_plain_newton_cannot(solv
         assert b.continuation_levels >= 2
         np.testing.assert_allclose(b.rho, a.rho, rtol=0, atol=1e-7 * RHO_REF)
         np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-6 * np.abs(a.u).max())
+    # one iteration per level is never enough: the error says how far the continuation got
+    m = MonolithicSolver(solver, PARAMS, load, rho0, config=MonolithicConfig(tol=1e-9, max_iter=1))
+    m.restore_state(start)
+    with pytest.raises(MonolithicError, match=r"continuation in the biology step reached h = "):
+        m.advance(0.1, 1.0)
 
 
 @pytest.mark.parametrize(
