@@ -306,9 +306,7 @@ class Mechanics(VectorSlave):
             cache.keep = 1 if self.warm_start_latest else 4
             # latest mode: factorize again after a slow solve (state mode: off, a
             # restored step must repeat bit for bit)
-            from mechanics.newton import LATEST_REFRESH
-
-            cache.refresh = LATEST_REFRESH if self.warm_start_latest else 0
+            cache.use_latest(self.warm_start_latest)
         sol = self._solve(latest)
         if not sol.newton.converged and latest is not None:
             sol = self._solve()

@@ -358,6 +358,14 @@ class FactorCache:
             return True
         return False
 
+    def use_latest(self, latest: bool) -> None:
+        """Set the refresh rule for an owner's rollback mode.
+
+        ``latest`` (each solve starts from the latest solution, no bit-identical
+        repeats needed): ``refresh = LATEST_REFRESH``; otherwise (exact restores) off.
+        """
+        self.refresh = LATEST_REFRESH if latest else 0
+
     def _evict(self, n_keep: int) -> None:
         while len(self._lus) > n_keep:
             _, (fac, _) = self._lus.popitem(last=False)

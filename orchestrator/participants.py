@@ -143,12 +143,10 @@ class MechanicsParticipant:
         self.bounds = {"psi": (0.0, np.inf)}
         self.last_newton: Any = None
         cache = getattr(solver, "factor_cache", None)
-        if cache is not None and hasattr(cache, "refresh"):
+        if cache is not None and hasattr(cache, "use_latest"):
             # as Mechanics.fmu: "latest" refactorizes after a slow solve; "state" must
             # repeat a restored step bit for bit, so it does not
-            from mechanics.newton import LATEST_REFRESH
-
-            cache.refresh = LATEST_REFRESH if warm_start == "latest" else 0
+            cache.use_latest(warm_start == "latest")
 
     def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102
         self.rho = _vec(values, "rho", self.n, self.name).copy()
