@@ -201,6 +201,12 @@ class MechanicsConfig:
         ``"y"`` (rollers). Default: ``{"fixed": "xy"}``.
     intorder
         Quadrature order on triangles (4: 6 points, exact for P2 linear elasticity).
+    kernels
+        Element kernels of the Newton residual, tangent and psi
+        (:mod:`mechanics.ckernels`): ``"auto"`` (default) the compiled C kernels
+        when a C compiler is available (built once, cached), else numpy; ``"c"``
+        (an error naming the cause if they cannot be built) or ``"numpy"`` (the
+        reference). Results agree to round-off; C is 5-10 times faster.
     """
 
     materials: dict[str, Material] = field(default_factory=default_materials)
@@ -210,8 +216,13 @@ class MechanicsConfig:
     load_boundary: str = "load"
     supports: dict[str, str] = field(default_factory=lambda: {"fixed": "xy"})
     intorder: int = 4
+    kernels: Literal["auto", "c", "numpy"] = "auto"
 
     def __post_init__(self) -> None:
+        if self.kernels not in ("auto", "c", "numpy"):
+            raise ConfigError(
+                f"MechanicsConfig.kernels must be 'auto', 'c' or 'numpy', got {self.kernels!r}"
+            )
         if self.hypothesis not in ("plane_stress", "plane_strain"):
             raise ConfigError(
                 "MechanicsConfig.hypothesis must be 'plane_stress' or 'plane_strain', "

@@ -25,8 +25,15 @@ import numpy as np
 import scipy.sparse as sp
 import skfem
 
+from .ckernels import ElementKernels, KernelUnavailable
 from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
-from .errors import BoundaryError, DensityError, MaterialError, NewtonConvergenceError
+from .errors import (
+    BoundaryError,
+    ConfigError,
+    DensityError,
+    MaterialError,
+    NewtonConvergenceError,
+)
 from .materials import Response, neo_hookean, neo_hookean_stress, saint_venant_kirchhoff
 from .mesh import BONE_REGIONS, TaggedMesh
 from .newton import FactorCache, NewtonResult, StepFailure, newton_solve
@@ -220,7 +227,7 @@ class MechanicsSolver:
         bone_pos[self.bone_elements] = np.arange(self.bone_elements.size)
         self._group_all = [el.size == n_el for _, el, _, _ in self._groups]
         self._group_bone = [bone_pos[el] for _, el, _, _ in self._groups]
-        self._w_cache: tuple[np.ndarray, np.ndarray, np.ndarray, list] | None = None
+        self._w_cache: tuple | None = None
         self._n_bone = n_exp[self.bone_elements, None]
         self._lam_bone = lam[self.bone_elements, None]
         self._mu_bone = mu[self.bone_elements, None]
@@ -272,6 +279,37 @@ class MechanicsSolver:
         self.free_dofs = np.setdiff1d(np.arange(self.n_dofs), self.fixed_dofs).astype(np.int64)
         self._free_sel, ind, ptr, shp = self._K.restrict(self.free_dofs, self.free_dofs)
         self._free_csr = (ind, ptr, shp)
+
+        # --- compiled kernels (mechanics.ckernels), numpy otherwise ------------
+        self._ck: ElementKernels | None = None
+        self._psi_last: tuple[np.ndarray, np.ndarray] | None = None
+        self.kernels = "numpy"
+        if config.kernels != "numpy":
+            try:
+                self._ck = ElementKernels(
+                    self._edofs_e.reshape(n_el, 12),
+                    self.dN.transpose(2, 3, 0, 1),
+                    self.dx * self.thickness,
+                    is_svk.astype(np.int8),
+                    lam,
+                    mu,
+                    self.hypothesis == "plane_stress",
+                    self.n_dofs,
+                )
+                self.kernels = "c"
+            except KernelUnavailable as exc:
+                if config.kernels == "c":
+                    raise ConfigError(
+                        f"MechanicsConfig.kernels = 'c' but the C kernels are unavailable: {exc}"
+                    ) from None
+        if self._ck is not None:
+            # element matrix entry (e, i, j) -> position in the free-dof CSR data (-1: a
+            # fixed row or column)
+            to_free = np.full(self._K.nnz, -1, dtype=np.int64)
+            to_free[self._free_sel] = np.arange(self._free_sel.size)
+            self._kmap = np.ascontiguousarray(
+                to_free[self._K.inverse].reshape(12, 12, n_el).transpose(2, 0, 1)
+            )
 
         # --- load boundary (lazily required) ----------------------------------
         self._load_shape: np.ndarray | None = None
@@ -355,7 +393,7 @@ class MechanicsSolver:
         return F
 
     def _density_cache(self, rho: np.ndarray):
-        """(rho, w, dw/drho, per-group weights), recomputed only when ``rho`` changes.
+        """(rho, w, dw/drho, per-group weights, w on all elements), recomputed when ``rho`` changes.
 
         ``w = (rho/rho*)^n`` and ``dw/drho`` at bone quadrature points (Eb, Q); the
         group weights are ``w`` on each material group's elements (None for a group
@@ -378,14 +416,16 @@ class MechanicsSolver:
                 g = np.ones((pos.size, self.n_qp))
                 g[pos >= 0] = w[pos[pos >= 0]]
                 gw.append(g)
-        for a in (w, dw, *[g for g in gw if g is not None]):
+        wfull = np.ones((self.tmesh.n_elements, self.n_qp))
+        wfull[self.bone_elements] = w
+        for a in (w, dw, wfull, *[g for g in gw if g is not None]):
             a.setflags(write=False)
-        self._w_cache = (np.array(rho, dtype=float, copy=True), w, dw, gw)
+        self._w_cache = (np.array(rho, dtype=float, copy=True), w, dw, gw, wfull)
         return self._w_cache
 
     def _density_factor(self, rho: np.ndarray):
         """Density factor w = (rho/rho*)^n at bone quadrature points and dw/drho, (Eb, Q)."""
-        _, w, dw, _ = self._density_cache(rho)
+        _, w, dw, _, _ = self._density_cache(rho)
         return w, dw
 
     def _responses(self, F: np.ndarray, tangent: bool = False) -> list[tuple[np.ndarray, Response]]:
@@ -453,6 +493,39 @@ class MechanicsSolver:
         Pe = P.transpose(2, 1, 3, 0).reshape(n_el, 2 * n_q, 2)  # (E, j q, a)
         re = np.matmul(self._B_e, Pe)  # (E, s, a): local index 2 s + a
         return np.bincount(self._edofs_e, weights=re.ravel(), minlength=self.n_dofs)
+
+    def _ck_status(self, st: int) -> None:
+        if st == 1:
+            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+        if st == 2:
+            raise StepFailure("non-finite stress")
+
+    def _force(self, u: np.ndarray, rho: np.ndarray) -> np.ndarray:
+        """Internal force (n_dofs,) at a checked ``u``, ``rho``; StepFailure if inadmissible."""
+        if self._ck is None:
+            P, _ = self._stress(u, rho, False)
+            return self._assemble_vector(P)
+        # psi of the same pass kept for psi_quadrature at this u (the last residual of
+        # a Newton run is at its solution, whose psi the coupling asks for next)
+        psi = np.empty((self.tmesh.n_elements, self.n_qp))
+        f, st = self._ck.internal_force(u, self._density_cache(rho)[4], psi)
+        self._ck_status(st)
+        self._psi_last = (u.copy(), psi)
+        return f
+
+    def _force_and_free_tangent(self, u: np.ndarray, rho: np.ndarray):
+        """Internal force (n_dofs,) and the tangent on the free dofs (csr)."""
+        ind, ptr, shp = self._free_csr
+        if self._ck is None:
+            P, A = self._stress(u, rho, True)
+            data = self._K.data(self._element_stiffness(A))[self._free_sel]
+            f = self._assemble_vector(P)
+        else:
+            f, data, st = self._ck.force_and_tangent(
+                u, self._density_cache(rho)[4], self._kmap, self._free_sel.size
+            )
+            self._ck_status(st)
+        return f, sp.csr_matrix((data, ind, ptr), shape=shp)
 
     def _element_stiffness(self, A: np.ndarray) -> np.ndarray:
         """Element matrices (12, 12, E), local index ``2 s + a``.
@@ -542,6 +615,14 @@ class MechanicsSolver:
         """Return the base energy psi_neo (MPa) at bone quadrature points, (Eb, Q)."""
         u = self._check_u(u)
         be = self.bone_elements
+        if self._ck is not None:
+            last = self._psi_last
+            if last is not None and np.array_equal(last[0], u):
+                return last[1][be]
+            psi, st = self._ck.energy(u, be)
+            if st:
+                raise ValueError("inadmissible displacement: J <= 0 at some bone quadrature point")
+            return psi
         F = self._grad(u) if be.size == self.tmesh.n_elements else self._grad(u, be)
         _, ok, psi = neo_hookean_stress(
             F, self._lam_bone, self._mu_bone, self.hypothesis, energy=True
@@ -624,17 +705,13 @@ class MechanicsSolver:
             else self._check_u(u_fixed)[self.fixed_dofs]
         )
         free = self.free_dofs
-        ind, ptr, shp = self._free_csr
 
         def evaluate(u: np.ndarray, s: float):
-            P, A = self._stress(u, rho, True)
-            r = self._assemble_vector(P) - s * f_ext
-            data = self._K.data(self._element_stiffness(A))[self._free_sel]
-            return r, sp.csr_matrix((data, ind, ptr), shape=shp)
+            f, K = self._force_and_free_tangent(u, rho)
+            return f - s * f_ext, K
 
         def residual(u: np.ndarray, s: float) -> np.ndarray:
-            P, _ = self._stress(u, rho, False)
-            return self._assemble_vector(P) - s * f_ext
+            return self._force(u, rho) - s * f_ext
 
         cache = self.factor_cache
         if cache is not None:
@@ -691,11 +768,12 @@ class MechanicsSolver:
         u, rho = self._check_u(u), self.check_density(rho)
         if cache.select(cache.anchor_key(u, rho)):
             return
-        _, A = self._stress_or_raise(u, rho, True)
-        ind, ptr, shp = self._free_csr
-        data = self._K.data(self._element_stiffness(A))[self._free_sel]
+        try:
+            _, K = self._force_and_free_tangent(u, rho)
+        except StepFailure as exc:
+            raise ValueError(f"inadmissible displacement: {exc}") from None
         cache.context = rho
-        cache.factor(sp.csr_matrix((data, ind, ptr), shape=shp), u)
+        cache.factor(K, u)
 
     def _reaction_scale(self, fixed_vals: np.ndarray, rho: np.ndarray) -> np.ndarray:
         u = np.zeros(self.n_dofs)

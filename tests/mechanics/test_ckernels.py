@@ -1,0 +1,152 @@
+"""The compiled element kernels (``mechanics/_kernels.c``) against the numpy reference.
+
+The C kernels fuse gradient, stress (and tangent) and assembly; they must give the
+internal force, the free-dof tangent and psi of the numpy kernels to round-off, on
+meshes with all three materials (neo-Hookean cortical and spongy bone, SVK stem),
+in plane stress and plane strain, detect inadmissible states the same way, and
+fail with a clear error when they cannot be built.
+"""
+
+import numpy as np
+import pytest
+from mech_helpers import mixed_mesh, nonuniform_density, smooth_displacement
+
+from mechanics import ckernels
+from mechanics.config import MechanicsConfig, NewtonConfig
+from mechanics.errors import ConfigError
+from mechanics.solver import MechanicsSolver
+
+needs_c = pytest.mark.skipif(not ckernels.available(), reason="no C compiler for the kernels")
+
+
+def _pair(hypothesis: str, **kw) -> tuple[MechanicsSolver, MechanicsSolver]:
+    mesh = mixed_mesh(8, 4)
+    c = MechanicsSolver(mesh, MechanicsConfig(hypothesis=hypothesis, thickness=2.0, kernels="c", **kw))
+    n = MechanicsSolver(
+        mesh, MechanicsConfig(hypothesis=hypothesis, thickness=2.0, kernels="numpy", **kw)
+    )
+    assert c.kernels == "c" and n.kernels == "numpy"
+    return c, n
+
+
+@needs_c
+@pytest.mark.parametrize("hypothesis", ["plane_stress", "plane_strain"])
+@pytest.mark.parametrize("amp", [0.0, 0.01, 0.08])
+def test_force_tangent_and_psi_match_numpy(hypothesis, amp):
+    c, n = _pair(hypothesis)
+    rho = nonuniform_density(n)
+    u = smooth_displacement(n, amp=amp, seed=3)
+    fc, fn = c._force(u, rho), n._force(u, rho)
+    # element contributions of size mu * strain * area cancel: compare to their scale
+    scale = np.abs(n._force(u, rho * 2.0)).max() + 1e-30
+    np.testing.assert_allclose(fc, fn, rtol=0, atol=1e-12 * scale + 1e-12)
+    fc2, Kc = c._force_and_free_tangent(u, rho)
+    fn2, Kn = n._force_and_free_tangent(u, rho)
+    np.testing.assert_array_equal(fc2, fc)
+    assert np.array_equal(Kc.indptr, Kn.indptr) and np.array_equal(Kc.indices, Kn.indices)
+    np.testing.assert_allclose(Kc.data, Kn.data, rtol=0, atol=1e-12 * np.abs(Kn.data).max())
+    np.testing.assert_allclose(c.psi_quadrature(u), n.psi_quadrature(u), rtol=1e-9, atol=1e-14)
+
+
+@needs_c
+def test_c_tangent_is_the_derivative_of_the_c_force():
+    c, _ = _pair("plane_stress")
+    rho = nonuniform_density(c)
+    u = smooth_displacement(c, amp=0.05, seed=1)
+    free = c.free_dofs
+    _, K = c._force_and_free_tangent(u, rho)
+    d = np.zeros(c.n_dofs)
+    d[free] = np.random.default_rng(2).standard_normal(free.size)
+    h = 1e-6
+    fd = (c._force(u + h * d, rho) - c._force(u - h * d, rho))[free] / (2 * h)
+    np.testing.assert_allclose(K @ d[free], fd, rtol=0, atol=1e-6 * np.abs(fd).max())
+
+
+@needs_c
+@pytest.mark.parametrize("hypothesis", ["plane_stress", "plane_strain"])
+def test_solutions_agree_with_numpy_kernels(hypothesis):
+    c, n = _pair(hypothesis, newton=NewtonConfig(rtol=1e-11, atol=0.0))
+    rho = nonuniform_density(n)
+    uc = un = None
+    for load in (20.0, 60.0):
+        a = c.solve(rho, load, -60.0, u0=uc)
+        b = n.solve(rho, load, -60.0, u0=un)
+        assert a.newton.converged and b.newton.converged
+        uc, un = a.u, b.u
+        np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-9 * np.abs(b.u).max())
+        np.testing.assert_allclose(c.psi_nodal(a.u), n.psi_nodal(b.u), rtol=1e-7, atol=1e-14)
+
+
+@needs_c
+def test_inadmissible_state_is_reported_like_numpy():
+    c, n = _pair("plane_stress")
+    rho = nonuniform_density(n)
+    u = np.zeros(n.n_dofs)
+    u[0::2] = -3.0 * n.basis.doflocs[0, 0::2]  # x -> -2x: det F < 0 everywhere
+    for s in (c, n):
+        with pytest.raises(ValueError, match="inadmissible"):
+            s.residual(u, rho, 1.0)
+        with pytest.raises(ValueError, match="inadmissible"):
+            s.psi_quadrature(u)
+        with pytest.raises(ValueError, match="inadmissible"):
+            s.set_factor_anchor({"u": u, "rho": rho})
+
+
+@needs_c
+def test_the_library_is_built_once_into_the_cache_folder(tmp_path, monkeypatch):
+    monkeypatch.setenv("BONE_COSIM_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(ckernels, "_lib", None)
+    monkeypatch.setattr(ckernels, "_error", None)
+    lib = ckernels.load()
+    files = list((tmp_path / "cache").glob("kernels-*.so"))
+    assert len(files) == 1 and lib is ckernels.load()
+    mtime = files[0].stat().st_mtime_ns
+    monkeypatch.setattr(ckernels, "_lib", None)
+    ckernels.load()  # a new process finds the built library
+    assert files[0].stat().st_mtime_ns == mtime
+    assert list((tmp_path / "cache").iterdir()) == files  # no temporary left behind
+
+
+def test_without_a_compiler_c_is_an_error_and_auto_falls_back(tmp_path, monkeypatch):
+    monkeypatch.setenv("BONE_COSIM_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setattr(ckernels, "_lib", None)
+    monkeypatch.setattr(ckernels, "_error", None)
+    assert not ckernels.available()
+    with pytest.raises(ConfigError, match="kernels = 'c'.*unavailable.*no-such-cc"):
+        MechanicsSolver(mixed_mesh(), MechanicsConfig(kernels="c"))
+    s = MechanicsSolver(mixed_mesh(), MechanicsConfig(thickness=2.0))
+    assert s.kernels == "numpy"
+    assert s.solve(nonuniform_density(s), 10.0).newton.converged
+
+
+def test_a_broken_compiler_names_its_error(tmp_path, monkeypatch):
+    cc = tmp_path / "cc"
+    cc.write_text("#!/bin/sh\necho 'fake compiler: cannot compile' >&2\nexit 1\n")
+    cc.chmod(0o755)
+    monkeypatch.setenv("BONE_COSIM_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setenv("CC", str(cc))
+    monkeypatch.setattr(ckernels, "_lib", None)
+    monkeypatch.setattr(ckernels, "_error", None)
+    with pytest.raises(ckernels.KernelUnavailable, match="fake compiler: cannot compile"):
+        ckernels.load()
+
+
+def test_bad_kernels_value_is_rejected():
+    with pytest.raises(ConfigError, match="kernels must be 'auto', 'c' or 'numpy'"):
+        MechanicsConfig(kernels="fortran")
+
+
+@needs_c
+def test_psi_of_the_last_residual_is_the_psi_of_a_fresh_pass():
+    c, n = _pair("plane_stress")
+    rho = nonuniform_density(n)
+    sol = c.solve(rho, 40.0, -60.0)
+    assert c._psi_last is not None and np.array_equal(c._psi_last[0], sol.u)
+    cached = c.psi_quadrature(sol.u)
+    fresh, st = c._ck.energy(sol.u, c.bone_elements)
+    assert st == 0
+    np.testing.assert_allclose(cached, fresh, rtol=1e-13, atol=1e-16)
+    np.testing.assert_allclose(cached, n.psi_quadrature(sol.u), rtol=1e-9, atol=1e-14)
+    other = sol.u * 0.5  # another u: computed afresh, not the kept one
+    np.testing.assert_allclose(c.psi_quadrature(other), n.psi_quadrature(other), rtol=1e-9, atol=1e-14)
