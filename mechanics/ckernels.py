@@ -197,7 +197,11 @@ class ElementKernels:
         """Internal force, tangent values ``data[kmap[e, i, j]] += k_e[i, j]`` and the status."""
         u = np.ascontiguousarray(u, dtype=float)
         w = self._weights(w)
-        if kmap.dtype != np.int64 or kmap.shape != (self.n_el, 12, 12) or not kmap.flags.c_contiguous:
+        if (
+            kmap.dtype != np.int64
+            or kmap.shape != (self.n_el, 12, 12)
+            or not kmap.flags.c_contiguous
+        ):
             raise ValueError("kmap must be a C-contiguous int64 array (E, 12, 12)")
         f = np.zeros(self.n_dofs)
         data = np.zeros(int(nnz))

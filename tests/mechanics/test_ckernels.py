@@ -21,7 +21,9 @@ needs_c = pytest.mark.skipif(not ckernels.available(), reason="no C compiler for
 
 def _pair(hypothesis: str, **kw) -> tuple[MechanicsSolver, MechanicsSolver]:
     mesh = mixed_mesh(8, 4)
-    c = MechanicsSolver(mesh, MechanicsConfig(hypothesis=hypothesis, thickness=2.0, kernels="c", **kw))
+    c = MechanicsSolver(
+        mesh, MechanicsConfig(hypothesis=hypothesis, thickness=2.0, kernels="c", **kw)
+    )
     n = MechanicsSolver(
         mesh, MechanicsConfig(hypothesis=hypothesis, thickness=2.0, kernels="numpy", **kw)
     )
@@ -149,4 +151,6 @@ def test_psi_of_the_last_residual_is_the_psi_of_a_fresh_pass():
     np.testing.assert_allclose(cached, fresh, rtol=1e-13, atol=1e-16)
     np.testing.assert_allclose(cached, n.psi_quadrature(sol.u), rtol=1e-9, atol=1e-14)
     other = sol.u * 0.5  # another u: computed afresh, not the kept one
-    np.testing.assert_allclose(c.psi_quadrature(other), n.psi_quadrature(other), rtol=1e-9, atol=1e-14)
+    np.testing.assert_allclose(
+        c.psi_quadrature(other), n.psi_quadrature(other), rtol=1e-9, atol=1e-14
+    )
