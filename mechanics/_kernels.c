@@ -158,11 +158,12 @@ static void gradient(const double *ue, const double *dNq, double F[2][2])
 
 /* Internal force f (n_dofs, accumulated: the caller zeroes it). With kdata, also
  * the tangent: element matrices scattered into kdata[kmap[e, i, j]] (kmap < 0:
- * not stored, e.g. a fixed dof). With psi (E, Q), also the unweighted energy. */
+ * not stored, e.g. a fixed dof). With psi (E, Q), also the unweighted energy;
+ * with Pout (E, Q, 4), also the unweighted stress P00, P01, P10, P11. */
 int bc_assemble(int64_t n_el, int64_t n_q, const double *u, const int64_t *edofs,
                 const double *dN, const double *wdx, const int8_t *kind, const double *lam,
                 const double *mu, const double *w, int plane_stress, double *f, double *kdata,
-                const int64_t *kmap, double *psi)
+                const int64_t *kmap, double *psi, double *Pout)
 {
     int status = 0;
     for (int64_t e = 0; e < n_el; ++e) {
@@ -182,6 +183,10 @@ int bc_assemble(int64_t n_el, int64_t n_q, const double *u, const int64_t *edofs
                 status = 1;
                 if (pq) *pq = NAN;
                 continue;
+            }
+            if (Pout) {
+                double *po = Pout + (e * n_q + q) * 4;
+                po[0] = P[0][0]; po[1] = P[0][1]; po[2] = P[1][0]; po[3] = P[1][1];
             }
             double c = w[e * n_q + q] * wdx[e * n_q + q];
             for (int s = 0; s < 6; ++s) {
@@ -243,6 +248,34 @@ int bc_energy(int64_t n_sel, int64_t n_q, const int64_t *sel, const double *u,
                 p = NAN;
             }
             psi[k * n_q + q] = p;
+        }
+    }
+    return status;
+}
+
+/* Internal force from a stored unweighted stress Pst (E, Q, 4) (bc_assemble's Pout)
+ * with new density weights w: the residual at the same displacement and another
+ * density, without gradient and constitutive law (P is linear in the weight). */
+int bc_reweight(int64_t n_el, int64_t n_q, const int64_t *edofs, const double *dN,
+                const double *wdx, const double *w, const double *Pst, double *f)
+{
+    int status = 0;
+    for (int64_t e = 0; e < n_el; ++e) {
+        const int64_t *ed = edofs + 12 * e;
+        double fe[12] = {0.0};
+        for (int64_t q = 0; q < n_q; ++q) {
+            const double *dNq = dN + (e * n_q + q) * 12;
+            const double *P = Pst + (e * n_q + q) * 4;
+            double c = w[e * n_q + q] * wdx[e * n_q + q];
+            for (int s = 0; s < 6; ++s) {
+                double gx = dNq[2 * s], gy = dNq[2 * s + 1];
+                fe[2 * s] += c * (P[0] * gx + P[1] * gy);
+                fe[2 * s + 1] += c * (P[2] * gx + P[3] * gy);
+            }
+        }
+        for (int i = 0; i < 12; ++i) {
+            if (!isfinite(fe[i]) && status == 0) status = 2;
+            f[ed[i]] += fe[i];
         }
     }
     return status;

@@ -76,8 +76,10 @@ def _build(cc: str, target: Path) -> None:
 
 def _declare(lib: ctypes.CDLL) -> None:
     p, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
-    lib.bc_assemble.argtypes = [i64, i64, p, p, p, p, p, p, p, p, i32, p, p, p, p]
+    lib.bc_assemble.argtypes = [i64, i64, p, p, p, p, p, p, p, p, i32, p, p, p, p, p]
     lib.bc_assemble.restype = i32
+    lib.bc_reweight.argtypes = [i64, i64, p, p, p, p, p, p]
+    lib.bc_reweight.restype = i32
     lib.bc_energy.argtypes = [i64, i64, p, p, p, p, p, p, p, i32, p]
     lib.bc_energy.restype = i32
 
@@ -169,25 +171,46 @@ class ElementKernels:
             raise ValueError(f"density weights must be ({self.n_el}, {self.n_q}), got {w.shape}")
         return w
 
+    def _out(self, a: np.ndarray | None, shape: tuple[int, ...], name: str) -> int | None:
+        if a is None:
+            return None
+        if a.shape != shape or a.dtype != float or not a.flags.c_contiguous:
+            raise ValueError(f"{name} must be a C-contiguous float array {shape}")
+        return _ptr(a)
+
     def internal_force(
-        self, u: np.ndarray, w: np.ndarray, psi: np.ndarray | None = None
+        self,
+        u: np.ndarray,
+        w: np.ndarray,
+        psi: np.ndarray | None = None,
+        P: np.ndarray | None = None,
     ) -> tuple[np.ndarray, int]:
         """Internal force (n_dofs,) and the status (0 ok, 1 inadmissible, 2 non-finite).
 
-        With ``psi`` (an (E, Q) float array), the unweighted strain energy density at
-        the quadrature points is written into it in the same pass.
+        In the same pass, optionally: the unweighted strain energy density at the
+        quadrature points into ``psi`` (E, Q), and the unweighted stress into ``P``
+        (E, Q, 4) for :meth:`reweighted_force`.
         """
         u = np.ascontiguousarray(u, dtype=float)
         w = self._weights(w)
-        if psi is not None and (
-            psi.shape != (self.n_el, self.n_q) or psi.dtype != float or not psi.flags.c_contiguous
-        ):
-            raise ValueError(f"psi must be a C-contiguous float array ({self.n_el}, {self.n_q})")
+        pp = self._out(psi, (self.n_el, self.n_q), "psi")
+        pP = self._out(P, (self.n_el, self.n_q, 4), "P")
         f = np.zeros(self.n_dofs)
         st = self.lib.bc_assemble(
             self.n_el, self.n_q, _ptr(u), _ptr(self.edofs), _ptr(self.dN), _ptr(self.wdx),
             _ptr(self.kind), _ptr(self.lam), _ptr(self.mu), _ptr(w), self.plane_stress,
-            _ptr(f), None, None, None if psi is None else _ptr(psi),
+            _ptr(f), None, None, pp, pP,
+        )  # fmt: skip
+        return f, int(st)
+
+    def reweighted_force(self, P: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
+        """Internal force from a stored unweighted stress ``P`` with new weights ``w``."""
+        w = self._weights(w)
+        pP = self._out(P, (self.n_el, self.n_q, 4), "P")
+        f = np.zeros(self.n_dofs)
+        st = self.lib.bc_reweight(
+            self.n_el, self.n_q, _ptr(self.edofs), _ptr(self.dN), _ptr(self.wdx), _ptr(w), pP,
+            _ptr(f),
         )  # fmt: skip
         return f, int(st)
 
@@ -208,7 +231,7 @@ class ElementKernels:
         st = self.lib.bc_assemble(
             self.n_el, self.n_q, _ptr(u), _ptr(self.edofs), _ptr(self.dN), _ptr(self.wdx),
             _ptr(self.kind), _ptr(self.lam), _ptr(self.mu), _ptr(w), self.plane_stress,
-            _ptr(f), _ptr(data), _ptr(kmap), None,
+            _ptr(f), _ptr(data), _ptr(kmap), None, None,
         )  # fmt: skip
         return f, data, int(st)
 

@@ -127,13 +127,16 @@ class NewtonConfig:
         residual, J <= 0, singular tangent or no convergence); 0 disables substepping.
     forcing
         Inexact solves inside a coupling loop (0, the default, disables): a run is
-        also converged when ``||r_free|| <= forcing * ||r_0||`` and the last
-        increment ``<= forcing * ||u - u_0||``, with ``r_0`` and ``u_0`` the residual
-        and the displacement at the initial guess. Warm-started from the previous
-        coupling iterate, ``r_0`` is proportional to the change of the density, so
-        the error of each solve is ``forcing`` times that change and tightens as the
-        coupling converges (an inexact Newton forcing term). Not for stand-alone
-        solves: a cold solve is then only accurate to ``forcing``.
+        also converged when, after at least one iteration, ``||r_free|| <= forcing *
+        ||r_0||``, with ``r_0`` the residual at the initial guess (the residual test
+        is made at the new iterate, so it bounds the error; no increment test).
+        Warm-started from the previous coupling iterate, ``r_0`` is proportional to
+        the change of the density, so the error of each solve is ``forcing`` times
+        that change and tightens as the coupling converges (an inexact Newton
+        forcing term). With it the refresh rule ``FactorCache.excess_refresh``
+        keeps the factorization fresh enough for one chord iteration per solve.
+        Not for stand-alone solves: a cold solve is then only accurate to
+        ``forcing``. Example 2 uses 0.1.
     factorization
         Sparse factorization of the tangent (:class:`mechanics.newton.FactorCache`):
         ``"auto"`` (default) CHOLMOD supernodal Cholesky when ``cvxopt`` is installed

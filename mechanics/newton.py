@@ -91,6 +91,15 @@ class NewtonResult:
 #: Mechanics.fmu with ``warm_start = 1``); chosen by measurement, see the README.
 LATEST_REFRESH = 4
 
+#: The same for inexact solves (``NewtonConfig.forcing > 0``), whose ideal is one chord
+#: iteration per solve: a solve factorizes again at its initial guess when the solves
+#: since the current factorization made more than this many iterations beyond their
+#: first (``FactorCache.excess_iterations``). A chord iteration (residual and
+#: triangular solve) costs about 1/7 of a tangent assembly plus factorization at 17k
+#: to 124k dofs, so this pays the extra iterations up to about the price of a new
+#: factorization and then buys one (the rent-or-buy rule).
+EXCESS_REFRESH = 7
+
 #: Factorization backends of :class:`FactorCache` (``NewtonConfig.factorization``).
 FACTORIZATIONS = ("auto", "cholmod", "superlu")
 
@@ -258,6 +267,11 @@ class FactorCache:
         solve slow is replaced. The decision depends on the previous solve, so an
         owner that needs bit-identical repeats after restoring an older state keeps
         it off (Mechanics.fmu with ``warm_start = 0``).
+    excess_refresh
+        Across inexact solves (``NewtonConfig.forcing > 0``; 0: off): a solve
+        factorizes again at its initial guess when the solves since the current
+        factorization made more than this many iterations beyond their first
+        (:data:`EXCESS_REFRESH`). Off in exact-restore mode, as ``refresh``.
 
     Attributes
     ----------
@@ -271,6 +285,9 @@ class FactorCache:
     stale_iterations
         Iterations of the last solve made with a factorization from before that
         solve (the ``refresh`` test).
+    excess_iterations
+        Iterations beyond the first of each solve since the current factorization
+        (the ``excess_refresh`` test).
     backend
         The backend in use (``"cholmod"`` or ``"superlu"``; ``"auto"`` resolved).
     context
@@ -290,6 +307,7 @@ class FactorCache:
         growth: float = 10.0,
         backend: str = "auto",
         refresh: int = 0,
+        excess_refresh: int = 0,
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -297,8 +315,11 @@ class FactorCache:
             raise ValueError(f"FactorCache keep={keep!r} must be >= 1")
         if anderson < 0:
             raise ValueError(f"FactorCache anderson={anderson!r} must be >= 0")
-        if refresh < 0:
-            raise ValueError(f"FactorCache refresh={refresh!r} must be >= 0")
+        if refresh < 0 or excess_refresh < 0:
+            raise ValueError(
+                f"FactorCache refresh={refresh!r} and excess_refresh={excess_refresh!r} "
+                "must be >= 0"
+            )
         if backend not in FACTORIZATIONS:
             raise ValueError(f"FactorCache backend={backend!r} is not one of {FACTORIZATIONS}")
         if backend == "auto":
@@ -321,6 +342,8 @@ class FactorCache:
         self.fallbacks = 0
         self.refresh = int(refresh)
         self.stale_iterations = 0
+        self.excess_refresh = int(excess_refresh)
+        self.excess_iterations = 0
         self.context: np.ndarray = np.zeros(0)
         self._lus: OrderedDict[bytes, tuple[_SuperLUFactor | _CholmodFactor, tuple]] = OrderedDict()
         self._key: bytes | None = None
@@ -362,9 +385,11 @@ class FactorCache:
         """Set the refresh rule for an owner's rollback mode.
 
         ``latest`` (each solve starts from the latest solution, no bit-identical
-        repeats needed): ``refresh = LATEST_REFRESH``; otherwise (exact restores) off.
+        repeats needed): ``refresh = LATEST_REFRESH`` and ``excess_refresh =
+        EXCESS_REFRESH``; otherwise (exact restores) both off.
         """
         self.refresh = LATEST_REFRESH if latest else 0
+        self.excess_refresh = EXCESS_REFRESH if latest else 0
 
     def _evict(self, n_keep: int) -> None:
         while len(self._lus) > n_keep:
@@ -509,6 +534,12 @@ def _slow(res_hist: list[float], r: np.ndarray | None, cache: FactorCache, targe
     return bool(remaining > cache.max_chord)
 
 
+def _bookkeep(cache: FactorCache, fresh: bool, stale: int, n_solves: int) -> None:
+    """Counters of the refresh rules at the end of a converged run."""
+    cache.stale_iterations = 0 if fresh else stale
+    cache.excess_iterations = 0 if fresh else cache.excess_iterations + max(0, n_solves - 1)
+
+
 def _newton_run(
     evaluate: Evaluate,
     u: np.ndarray,
@@ -530,7 +561,6 @@ def _newton_run(
     ``cold_chord=False``). See the module docstring.
     """
     u = u.copy()
-    u_start_free = u[free].copy() if cfg.forcing > 0.0 else None
     res_hist: list[float] = []
     inc_hist: list[float] = []
     tol = cfg.atol + cfg.rtol * f_norm
@@ -544,7 +574,16 @@ def _newton_run(
     # refresh across solves: the previous solve needed many iterations with an old
     # factorization, so factorize again at the initial guess
     refresh = bool(
-        chord and cache.lu is not None and cache.refresh and cache.stale_iterations > cache.refresh
+        chord
+        and cache.lu is not None
+        and (
+            (cache.refresh and cache.stale_iterations > cache.refresh)
+            or (
+                cfg.forcing > 0.0
+                and cache.excess_refresh
+                and cache.excess_iterations > cache.excess_refresh
+            )
+        )
     )
     stale = 0  # iterations of this run with a factorization made before the run
     fresh = False  # a factorization was made in this run
@@ -575,16 +614,11 @@ def _newton_run(
             )
             if res <= tol and inc_ok:
                 if fast:
-                    cache.stale_iterations = 0 if fresh else stale
+                    _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
-            if (
-                cfg.forcing > 0.0
-                and it >= 1
-                and res <= cfg.forcing * res_hist[0]
-                and inc_hist[-1] <= cfg.forcing * _norm(u[free] - u_start_free)
-            ):
+            if cfg.forcing > 0.0 and it >= 1 and res <= cfg.forcing * res_hist[0]:
                 if fast:
-                    cache.stale_iterations = 0 if fresh else stale
+                    _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged (forcing) in {it} iteration(s)"
             floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
             if it >= 2 and inc_hist[-1] <= floor:
@@ -592,7 +626,7 @@ def _newton_run(
                 # residual floor of a finite-strain formulation is ~eps * mu * area).
                 if res <= 1e3 * tol + 1e-6 * res_hist[0]:
                     if fast:
-                        cache.stale_iterations = 0 if fresh else stale
+                        _bookkeep(cache, fresh, stale, it)
                     return (
                         u,
                         True,

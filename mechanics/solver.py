@@ -282,7 +282,7 @@ class MechanicsSolver:
 
         # --- compiled kernels (mechanics.ckernels), numpy otherwise ------------
         self._ck: ElementKernels | None = None
-        self._psi_last: tuple[np.ndarray, np.ndarray] | None = None
+        self._psi_last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.kernels = "numpy"
         if config.kernels != "numpy":
             try:
@@ -505,12 +505,23 @@ class MechanicsSolver:
         if self._ck is None:
             P, _ = self._stress(u, rho, False)
             return self._assemble_vector(P)
-        # psi of the same pass kept for psi_quadrature at this u (the last residual of
-        # a Newton run is at its solution, whose psi the coupling asks for next)
+        w = self._density_cache(rho)[4]
+        last = self._psi_last
+        if last is not None and np.array_equal(last[0], u):
+            # the same u as the last evaluation, another density: P is linear in the
+            # weight, so only the assembly is redone (the first residual of a solve
+            # that starts from the previous solution)
+            f, st = self._ck.reweighted_force(last[2], w)
+            self._ck_status(st)
+            return f
+        # psi and P of the same pass are kept: psi_quadrature at this u (the last
+        # residual of a Newton run is at its solution, whose psi the coupling asks
+        # for next) and the next residual at this u with another density
         psi = np.empty((self.tmesh.n_elements, self.n_qp))
-        f, st = self._ck.internal_force(u, self._density_cache(rho)[4], psi)
+        P = np.empty((self.tmesh.n_elements, self.n_qp, 4))
+        f, st = self._ck.internal_force(u, w, psi, P)
         self._ck_status(st)
-        self._psi_last = (u.copy(), psi)
+        self._psi_last = (u.copy(), psi, P)
         return f
 
     def _force_and_free_tangent(self, u: np.ndarray, rho: np.ndarray):

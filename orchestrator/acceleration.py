@@ -35,6 +35,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import numpy as np
+from scipy.linalg import solve_triangular
 
 
 class Acceleration:
@@ -199,6 +200,7 @@ class IQNILS(Acceleration):
         #: entry-wise ``-J0^-1`` of an initial diagonal Jacobian ``J0`` of the
         #: residual (None: ``J0 = -I``, plain IQN-ILS); set by the master
         self.gain: np.ndarray | None = None
+        self._dots = _GramCache()
 
     def start_step(self) -> None:  # noqa: D102
         super().start_step()
@@ -256,7 +258,7 @@ class IQNILS(Acceleration):
             self._W.insert(0, xt - self._xt_prev)
         self._r_prev = r
         self._xt_prev = xt
-        rn = float(np.linalg.norm(r))
+        rn = _norm(r)
         base = (x_in / s, r, xt)  # the iterate the update starts from
         if self._old and self._best is not None and rn > self._best[0]:
             # the residual grew with columns of past steps in the model: they do not
@@ -282,7 +284,10 @@ class IQNILS(Acceleration):
                 return (xb + g * rb) * s
             self.omega = self._omega0
             return (xb + self._omega0 * rb) * s
-        alpha, keep = _filtered_least_squares(np.column_stack(V), -rb, self.filter_eps)
+        if self.filter_eps >= _GRAM_EPS:
+            alpha, keep = self._dots.least_squares(V, -rb, self.filter_eps)
+        else:
+            alpha, keep = _filtered_least_squares(np.column_stack(V), -rb, self.filter_eps)
         self.n_columns = int(keep.size)
         self.n_filtered = len(V) - int(keep.size)
         # drop filtered columns from this step's history as preCICE does
@@ -291,14 +296,88 @@ class IQNILS(Acceleration):
         for j in dropped:
             del self._V[j]
             del self._W[j]
-        Wm = np.column_stack([W[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
+        Wa = np.zeros_like(r)  # W alpha, column by column (no n x m copies)
+        Va = np.zeros_like(r)
+        for a, j in zip(alpha, keep, strict=True):
+            Wa += a * W[j]
+            if g is not None:
+                Va += a * V[j]
         self.omega = float("nan")
         if g is not None:
             # multi-secant inverse Jacobian with initial guess J0^-1:
             # dx = -J0^-1 (r + V alpha) + (W - V) alpha
-            Vm = np.column_stack([V[j] for j in keep]) if keep.size else np.zeros((r.size, 0))
-            return (xb + g * (rb + Vm @ alpha) + (Wm - Vm) @ alpha) * s
-        return (xtb + Wm @ alpha) * s
+            return (xb + g * (rb + Va) + (Wa - Va)) * s
+        return (xtb + Wa) * s
+
+
+#: Filter thresholds from this one up use the cached Gram matrix
+#: (:class:`_GramCache`); below it the QR filter, whose Gram-Schmidt resolves
+#: near-dependence the squared quantities of the Gram matrix cannot.
+_GRAM_EPS = 1e-4
+
+
+def _norm(x: np.ndarray) -> float:
+    """2-norm without BLAS (its threads cost milliseconds per call on a busy machine)."""
+    return float(np.sqrt(np.einsum("i,i->", x, x)))
+
+
+class _GramCache:
+    """The filtered least squares of :func:`_filtered_least_squares` from inner products.
+
+    The columns of IQN-ILS are arrays that never change once made, and from one
+    coupling iteration to the next one column is new: the inner products of the
+    others are kept (keyed by the arrays' identity; each entry keeps its arrays
+    alive, so an identity cannot be reused while its entry exists, and entries of
+    columns no longer in the model are dropped). The QR filter then runs on the
+    Gram matrix ``G = V^T V`` as a Cholesky factorization ``R^T R`` taken column by
+    column in the same order: column ``j`` is dropped when the part of it
+    orthogonal to the kept columns, ``sqrt(G_jj - |R_K^-T G_Kj|^2)``, is below
+    ``eps`` times its norm, the same test as the Gram-Schmidt one. Per update this
+    costs ``m + 1`` inner products of length ``n`` instead of the ``O(n m^2)`` of a
+    Gram-Schmidt pass (at paper size, ``n`` = 6e4 nodes and ``m`` ~ 20 columns:
+    about 1 ms instead of 15). Valid for ``eps >= 1e-4``, whose squares are far
+    above round-off.
+    """
+
+    def __init__(self) -> None:
+        self._dots: dict[tuple[int, int], tuple[float, np.ndarray, np.ndarray]] = {}
+
+    def _dot(self, a: np.ndarray, b: np.ndarray) -> float:
+        key = (id(a), id(b)) if id(a) <= id(b) else (id(b), id(a))
+        hit = self._dots.get(key)
+        if hit is None:
+            hit = (float(np.einsum("i,i->", a, b)), a, b)
+            self._dots[key] = hit
+        return hit[0]
+
+    def least_squares(
+        self, V: list[np.ndarray], b: np.ndarray, eps: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(alpha, keep)`` as :func:`_filtered_least_squares` for the columns ``V``."""
+        live = {id(v) for v in V}
+        self._dots = {k: e for k, e in self._dots.items() if k[0] in live and k[1] in live}
+        m = len(V)
+        R = np.zeros((m, m))
+        keep: list[int] = []
+        for j in range(m):
+            gjj = self._dot(V[j], V[j])
+            if gjj == 0.0:
+                continue
+            k = len(keep)
+            g = np.array([self._dot(V[i], V[j]) for i in keep])
+            rk = solve_triangular(R[:k, :k], g, trans="T") if k else g
+            rest = gjj - float(rk @ rk)
+            if rest < (eps * eps) * gjj:
+                continue
+            R[:k, k] = rk
+            R[k, k] = np.sqrt(rest)
+            keep.append(j)
+        k = len(keep)
+        if k == 0:
+            return np.zeros(0), np.zeros(0, dtype=int)
+        c = np.array([float(np.einsum("i,i->", V[j], b)) for j in keep])
+        y = solve_triangular(R[:k, :k], c, trans="T")
+        return solve_triangular(R[:k, :k], y), np.asarray(keep, dtype=int)
 
 
 def _filtered_least_squares(
@@ -339,8 +418,6 @@ def _filtered_least_squares(
     k = len(keep)
     if k == 0:
         return np.zeros(0), np.zeros(0, dtype=int)
-    from scipy.linalg import solve_triangular
-
     alpha = solve_triangular(R[:k, :k], Q[:, :k].T @ b)
     return alpha, np.asarray(keep, dtype=int)
 

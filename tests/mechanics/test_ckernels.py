@@ -154,3 +154,19 @@ def test_psi_of_the_last_residual_is_the_psi_of_a_fresh_pass():
     np.testing.assert_allclose(
         c.psi_quadrature(other), n.psi_quadrature(other), rtol=1e-9, atol=1e-14
     )
+
+
+@needs_c
+def test_force_at_the_last_u_with_another_density_is_reweighted_exactly():
+    c, n = _pair("plane_stress")
+    rho = nonuniform_density(n)
+    u = smooth_displacement(n, amp=0.02, seed=4)
+    c._force(u, rho)  # stores P at u
+    P_kept = c._psi_last[2]
+    rho2 = rho * (1.0 + 0.2 * np.cos(np.arange(rho.size)))
+    f = c._force(u, rho2)  # reweighted, no constitutive evaluation
+    assert c._psi_last[2] is P_kept
+    fresh, st = c._ck.internal_force(u, c._density_cache(rho2)[4])
+    assert st == 0
+    np.testing.assert_allclose(f, fresh, rtol=0, atol=1e-13 * np.abs(fresh).max())
+    np.testing.assert_allclose(f, n._force(u, rho2), rtol=0, atol=1e-11 * np.abs(fresh).max())

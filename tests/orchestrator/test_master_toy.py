@@ -372,3 +372,24 @@ def test_monolithic_linear_solve_checks_accuracy_and_falls_back(monkeypatch):
     x = mono._solve(J, b)
     assert calls == ["MMD_AT_PLUS_A", "COLAMD"]
     assert np.linalg.norm(J @ x - b) <= 1e-6 * np.linalg.norm(b)
+
+
+def test_gram_least_squares_matches_the_qr_filter_over_changing_columns():
+    from orchestrator.acceleration import _GramCache
+
+    rng = np.random.default_rng(5)
+    n = 200
+    cache = _GramCache()
+    cols = [rng.standard_normal(n) for _ in range(3)]
+    for it in range(12):
+        new = rng.standard_normal(n)
+        if it % 4 == 3:  # nearly dependent on the newest two: the filter drops one
+            new = cols[0] + 0.5 * cols[1] + 1e-3 * rng.standard_normal(n)
+        cols = [new, *cols][:8]  # newest first, oldest dropped, as IQN-ILS does
+        b = rng.standard_normal(n)
+        a_ref, k_ref = _filtered_least_squares(np.column_stack(cols), b, 0.1)
+        a, k = cache.least_squares(cols, b, 0.1)
+        assert k.tolist() == k_ref.tolist()
+        np.testing.assert_allclose(a, a_ref, rtol=1e-9, atol=1e-12)
+        live = {id(c) for c in cols}
+        assert all(key[0] in live and key[1] in live for key in cache._dots)

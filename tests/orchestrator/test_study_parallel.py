@@ -19,11 +19,15 @@ from orchestrator.study import InjectedFailure, StudyError, resume_study, run_st
 SHORT = ["time.t_end=0.1", "time.output_times=[0.05, 0.1]"]
 VALUES = ("t", "load_N", "rho", "psi", "stimulus", "von_mises", "strain")
 #: A resumed in-process run restarts the mechanics from the checkpointed displacement with
-#: a new factorization (the in-process state has no factorization anchor), so it agrees with
-#: the uninterrupted run to the Newton tolerance (as in tests/examples): relative 1e-9, and
-#: for the stress and strain of a nearly unloaded zone (the shielded FP zone 4 carries about
-#: 0.01 MPa at the 15 mm slice) absolutely 1e-6 MPa and 1e-9.
-RESUMED = 1e-9
+#: a new factorization (the in-process state has no factorization anchor). Example 2 solves
+#: the mechanics inexactly inside the coupling loop (``mechanics.newton.forcing = 0.1``:
+#: each solve to 0.1 x its initial residual, which shrinks with the density change), so the
+#: resumed run takes another path to the same coupled solution and agrees with the
+#: uninterrupted one to the coupling tolerance (relative 1e-6; measured 4e-8), and for the
+#: stress and strain of a nearly unloaded zone (the shielded FP zone 4 carries about 0.01 MPa
+#: at the 15 mm slice) absolutely 1e-6 MPa and 1e-9. (The FMU path restores the
+#: factorization by its anchor and resumes bit for bit: tests/examples.)
+RESUMED = 1e-6
 ABS = {"von_mises": 1e-6, "strain": 1e-9}
 
 
