@@ -586,6 +586,7 @@ def _newton_run(
         )
     )
     stale = 0  # iterations of this run with a factorization made before the run
+    factored_at: set[bytes] = set()  # iterates of this run with a factorization
     fresh = False  # a factorization was made in this run
     for it in range(cfg.max_iter + 1):
         K = None
@@ -658,6 +659,14 @@ def _newton_run(
                     best_u, best_res = u.copy(), res
                 newton_step = K is not None
                 if newton_step:
+                    if chord:
+                        # a chord run that comes back to an iterate it factorized at
+                        # cycles (the best-iterate restarts repeat themselves): give it
+                        # up for full Newton from the start (the caller's fallback)
+                        key = FactorCache.anchor_key(u, np.zeros(0))
+                        if key in factored_at:
+                            return u, False, res_hist, inc_hist, "chord iterations cycle"
+                        factored_at.add(key)
                     cache.factor(K, u)
                     fresh = True
                 elif not fresh:

@@ -87,3 +87,30 @@ def test_warm_start_converges_in_fewer_iterations():
     assert b.newton.converged and c.newton.converged
     assert b.newton.iterations < c.newton.iterations
     assert np.allclose(b.u, c.u, atol=1e-8 * np.abs(c.u).max())
+
+
+def test_a_cycling_chord_run_is_given_up_for_full_newton_at_once():
+    """r(u) = sin u + u/20 from u0 = 1.6: the Newton step and the accelerated chord step
+    both raise the residual, so the chord run goes back to its best iterate, u0, where it
+    already factorized: it would repeat itself until max_iter (a paper-size coupling step
+    once spent 25 iterations and 16 factorizations so). The run stops at the repeat, one
+    factorization made (newton_solve then goes on with full Newton from the start)."""
+    import scipy.sparse as sp
+
+    from mechanics import newton
+    from mechanics.newton import FactorCache
+
+    def evaluate(u, s):
+        return np.sin(u) + 0.05 * u, sp.csr_matrix(np.diag(np.cos(u) + 0.05))
+
+    def residual(u, s):
+        return np.sin(u) + 0.05 * u
+
+    cache = FactorCache(backend="superlu")
+    free = np.array([0])
+    cfg = NewtonConfig(max_substeps=0)
+    u, ok, res, _, msg = newton._newton_run(
+        evaluate, np.array([1.6]), 1.0, free, 1.0, cfg, 1.0, cache, residual
+    )
+    assert not ok and msg == "chord iterations cycle"
+    assert cache.factorizations == 1 and len(res) <= 4
