@@ -12,11 +12,12 @@
  * Layout (all arrays C-contiguous):
  *   u      (n_dofs)          displacement
  *   edofs  (E, 12)           element dofs, local index 2 s + a
- *   dN     (E, Q, 6, 2)      dN_s / dX_J at the quadrature points
+ *   dN     (E, 6, 2, Q)      dN_s / dX_J at the quadrature points
  *   wdx    (E, Q)            thickness * quadrature weight * |det J|
  *   kind   (E)               0 neo-Hookean, 1 Saint Venant-Kirchhoff
  *   lam,mu (E)               Lame parameters
  *   w      (E, Q)            density weight (rho / rho*)^n (1 outside bone)
+ *   kmap   (E, 12, 12) int32 position of an element matrix entry in the CSR data
  * Return value: 0 ok, 1 J <= 0 or no lambda3 at some point, 2 non-finite stress.
  */
 #include <math.h>
@@ -145,6 +146,12 @@ static int point(const double F[2][2], int kind, double lam, double mu, int plan
     return 1;
 }
 
+/* dN_s,J at point q of an element (its block dNe = dN + e * 12 * n_q) as dNq[2 s + J] */
+static void gather_dN(const double *dNe, int64_t n_q, int64_t q, double dNq[12])
+{
+    for (int i = 0; i < 12; ++i) dNq[i] = dNe[i * n_q + q];
+}
+
 static void gradient(const double *ue, const double *dNq, double F[2][2])
 {
     F[0][0] = 1.0; F[0][1] = 0.0; F[1][0] = 0.0; F[1][1] = 1.0;
@@ -163,7 +170,7 @@ static void gradient(const double *ue, const double *dNq, double F[2][2])
 int bc_assemble(int64_t n_el, int64_t n_q, const double *u, const int64_t *edofs,
                 const double *dN, const double *wdx, const int8_t *kind, const double *lam,
                 const double *mu, const double *w, int plane_stress, double *f, double *kdata,
-                const int64_t *kmap, double *psi, double *Pout)
+                const int32_t *kmap, double *psi, double *Pout)
 {
     int status = 0;
     for (int64_t e = 0; e < n_el; ++e) {
@@ -175,7 +182,8 @@ int bc_assemble(int64_t n_el, int64_t n_q, const double *u, const int64_t *edofs
         }
         if (kdata) memset(ke, 0, sizeof ke);
         for (int64_t q = 0; q < n_q; ++q) {
-            const double *dNq = dN + (e * n_q + q) * 12;
+            double dNq[12];
+            gather_dN(dN + e * 12 * n_q, n_q, q, dNq);
             double F[2][2], P[2][2], A[2][2][2][2];
             gradient(ue, dNq, F);
             double *pq = psi ? psi + e * n_q + q : NULL;
@@ -217,10 +225,10 @@ int bc_assemble(int64_t n_el, int64_t n_q, const double *u, const int64_t *edofs
             f[ed[i]] += fe[i];
         }
         if (kdata) {
-            const int64_t *km = kmap + 144 * e;
+            const int32_t *km = kmap + 144 * e;
             for (int i = 0; i < 12; ++i)
                 for (int j = 0; j < 12; ++j) {
-                    int64_t k = km[12 * i + j];
+                    int32_t k = km[12 * i + j];
                     if (k >= 0) kdata[k] += ke[i][j];
                 }
         }
@@ -241,8 +249,9 @@ int bc_energy(int64_t n_sel, int64_t n_q, const int64_t *sel, const double *u,
         double ue[12];
         for (int i = 0; i < 12; ++i) ue[i] = u[ed[i]];
         for (int64_t q = 0; q < n_q; ++q) {
-            double F[2][2], P[2][2], p;
-            gradient(ue, dN + (e * n_q + q) * 12, F);
+            double F[2][2], P[2][2], p, dNq[12];
+            gather_dN(dN + e * 12 * n_q, n_q, q, dNq);
+            gradient(ue, dNq, F);
             if (!point(F, kind[e], lam[e], mu[e], plane_stress, P, NULL, &p)) {
                 status = 1;
                 p = NAN;
@@ -264,7 +273,8 @@ int bc_reweight(int64_t n_el, int64_t n_q, const int64_t *edofs, const double *d
         const int64_t *ed = edofs + 12 * e;
         double fe[12] = {0.0};
         for (int64_t q = 0; q < n_q; ++q) {
-            const double *dNq = dN + (e * n_q + q) * 12;
+            double dNq[12];
+            gather_dN(dN + e * 12 * n_q, n_q, q, dNq);
             const double *P = Pst + (e * n_q + q) * 4;
             double c = w[e * n_q + q] * wdx[e * n_q + q];
             for (int s = 0; s < 6; ++s) {

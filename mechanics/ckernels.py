@@ -138,7 +138,8 @@ class ElementKernels:
     edofs
         (E, 12) int64 element dofs (local index ``2 s + a``).
     dN
-        (E, Q, 6, 2) shape function gradients at the quadrature points.
+        (E, 6, 2, Q) shape function gradients at the quadrature points (used in
+        place if C-contiguous float, as ``MechanicsSolver`` keeps them).
     wdx
         (E, Q) thickness times quadrature weight times |det J|.
     kind
@@ -162,7 +163,7 @@ class ElementKernels:
         self.n_el, self.n_q = self.wdx.shape
         self.plane_stress = int(bool(plane_stress))
         self.n_dofs = int(n_dofs)
-        if self.edofs.shape != (self.n_el, 12) or self.dN.shape != (self.n_el, self.n_q, 6, 2):
+        if self.edofs.shape != (self.n_el, 12) or self.dN.shape != (self.n_el, 6, 2, self.n_q):
             raise ValueError("ElementKernels: inconsistent element array shapes")
 
     def _weights(self, w: np.ndarray) -> np.ndarray:
@@ -217,15 +218,14 @@ class ElementKernels:
     def force_and_tangent(
         self, u: np.ndarray, w: np.ndarray, kmap: np.ndarray, nnz: int
     ) -> tuple[np.ndarray, np.ndarray, int]:
-        """Internal force, tangent values ``data[kmap[e, i, j]] += k_e[i, j]`` and the status."""
+        """Internal force, tangent values ``data[kmap[e, i, j]] += k_e[i, j]`` and the status.
+
+        ``kmap`` (E, 12, 12) int32; entries < 0 are not stored (fixed dofs).
+        """
         u = np.ascontiguousarray(u, dtype=float)
         w = self._weights(w)
-        if (
-            kmap.dtype != np.int64
-            or kmap.shape != (self.n_el, 12, 12)
-            or not kmap.flags.c_contiguous
-        ):
-            raise ValueError("kmap must be a C-contiguous int64 array (E, 12, 12)")
+        if kmap.dtype != np.int32 or kmap.shape != (self.n_el, 12, 12) or not kmap.flags.c_contiguous:
+            raise ValueError("kmap must be a C-contiguous int32 array (E, 12, 12)")
         f = np.zeros(self.n_dofs)
         data = np.zeros(int(nnz))
         st = self.lib.bc_assemble(

@@ -565,6 +565,9 @@ def _newton_run(
     inc_hist: list[float] = []
     tol = cfg.atol + cfg.rtol * f_norm
     fast = cache is not None and residual is not None
+    # the forcing stop only for warm solves (a kept factorization: a solve in a
+    # sequence); the first solve of a solver is exact
+    inexact = cfg.forcing > 0.0 and fast and cache.lu is not None
     if fast and full:
         cache.clear()
     chord = fast and not full and (cache.lu is not None or cache.cold_chord)
@@ -617,7 +620,7 @@ def _newton_run(
                 if fast:
                     _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
-            if cfg.forcing > 0.0 and it >= 1 and res <= cfg.forcing * res_hist[0]:
+            if inexact and it >= 1 and res <= cfg.forcing * res_hist[0]:
                 if fast:
                     _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged (forcing) in {it} iteration(s)"

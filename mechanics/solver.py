@@ -64,7 +64,9 @@ class _Pattern:
 
     def __init__(self, rows: np.ndarray, cols: np.ndarray, shape: tuple[int, int]) -> None:
         keys = rows.astype(np.int64).ravel() * shape[1] + cols.astype(np.int64).ravel()
-        ukeys, self.inverse = np.unique(keys, return_inverse=True)
+        ukeys, inverse = np.unique(keys, return_inverse=True)
+        # int32 where the nonzeros allow it: half the memory (35 MB at paper HF)
+        self.inverse = inverse.astype(np.int32) if ukeys.size < 2**31 else inverse
         self.rows = ukeys // shape[1]
         self.cols = ukeys % shape[1]
         self.nnz = ukeys.size
@@ -213,14 +215,15 @@ class MechanicsSolver:
             if el.size:
                 self._groups.append((law, el, lam[el, None], mu[el, None]))
         # mesh-only data of the residual kernel: t * dx * grad N, (6, 2, E, Q)
-        self._B = self.dN * (self.dx * self.thickness)
         # the same operators laid out per element for batched matmuls (E, 6, 2 Q), and
         # the element dofs in (E, 12) order: the gradient and the assembly of the
         # residual are then (2 x 6) @ (6 x 2Q) and (6 x 2Q) @ (2Q x 2) per element,
         # 3-4 times faster than the einsum contractions at paper size
+        # (the C kernels use _dN_e in place; _B_e = t dx _dN_e, of the numpy residual,
+        # is made when first needed)
         n_q = self.dN.shape[3]
         self._dN_e = np.ascontiguousarray(self.dN.transpose(2, 0, 1, 3).reshape(n_el, 6, 2 * n_q))
-        self._B_e = np.ascontiguousarray(self._B.transpose(2, 0, 1, 3).reshape(n_el, 6, 2 * n_q))
+        self._B_e_cache: np.ndarray | None = None
         self._edofs_e = np.ascontiguousarray(self.edofs.T).ravel()
         # per group: all elements (no gather/scatter) and the group's bone elements
         bone_pos = np.full(n_el, -1, dtype=np.int64)
@@ -288,7 +291,7 @@ class MechanicsSolver:
             try:
                 self._ck = ElementKernels(
                     self._edofs_e.reshape(n_el, 12),
-                    self.dN.transpose(2, 3, 0, 1),
+                    self._dN_e.reshape(n_el, 6, 2, self.n_qp),
                     self.dx * self.thickness,
                     is_svk.astype(np.int8),
                     lam,
@@ -305,8 +308,8 @@ class MechanicsSolver:
         if self._ck is not None:
             # element matrix entry (e, i, j) -> position in the free-dof CSR data (-1: a
             # fixed row or column)
-            to_free = np.full(self._K.nnz, -1, dtype=np.int64)
-            to_free[self._free_sel] = np.arange(self._free_sel.size)
+            to_free = np.full(self._K.nnz, -1, dtype=np.int32)
+            to_free[self._free_sel] = np.arange(self._free_sel.size, dtype=np.int32)
             self._kmap = np.ascontiguousarray(
                 to_free[self._K.inverse].reshape(12, 12, n_el).transpose(2, 0, 1)
             )
@@ -488,6 +491,16 @@ class MechanicsSolver:
             raise StepFailure("non-finite stress")
         return P, A
 
+    @property
+    def _B_e(self) -> np.ndarray:
+        """``t dx dN`` per element, (E, 6, 2Q), for the numpy residual assembly."""
+        if self._B_e_cache is None:
+            n_el, n_q = self.dx.shape
+            w = (self.dx * self.thickness).reshape(n_el, 1, 1, n_q)
+            B = self._dN_e.reshape(n_el, 6, 2, n_q) * w
+            self._B_e_cache = B.reshape(n_el, 6, 2 * n_q)
+        return self._B_e_cache
+
     def _assemble_vector(self, P: np.ndarray) -> np.ndarray:
         n_el, n_q = P.shape[2], P.shape[3]
         Pe = P.transpose(2, 1, 3, 0).reshape(n_el, 2 * n_q, 2)  # (E, j q, a)
@@ -570,8 +583,10 @@ class MechanicsSolver:
     def internal_force(self, u: np.ndarray, rho: np.ndarray | None = None) -> np.ndarray:
         """``t * int P : grad v dA`` (n_dofs,), N."""
         u, rho = self._check_u(u), self.check_density(rho)
-        P, _ = self._stress_or_raise(u, rho, False)
-        return self._assemble_vector(P)
+        try:
+            return self._force(u, rho)
+        except StepFailure as exc:
+            raise ValueError(f"inadmissible displacement: {exc}") from None
 
     def _stress_or_raise(self, u, rho, tangent):
         try:

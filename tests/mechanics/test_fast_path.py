@@ -179,7 +179,12 @@ def test_forcing_stops_at_a_fraction_of_the_initial_residual_and_tightens():
         MechanicsConfig(thickness=1.0, newton=NewtonConfig(rtol=1e-10, atol=0.0, forcing=1e-2)),
     )
     rho = nonuniform_density(plain)
-    u = inexact.solve(rho, 5.0, -60.0).u
+    first = inexact.solve(rho, 5.0, -60.0)
+    u = first.u
+    # the first solve (no kept factorization) is exact: the forcing stop is for warm solves
+    assert first.newton.message.startswith("converged in")
+    ref = plain.solve(rho, 5.0, -60.0).u
+    np.testing.assert_allclose(u, ref, rtol=0, atol=1e-8 * np.abs(ref).max())
     # a sequence of shrinking density changes, as in a converging coupling loop
     for k, step in enumerate((0.1, 0.01, 1e-3, 1e-4)):
         rho_k = rho * (1.0 + step * (-1) ** k)
