@@ -224,7 +224,8 @@ class ElementKernels:
         """
         u = np.ascontiguousarray(u, dtype=float)
         w = self._weights(w)
-        if kmap.dtype != np.int32 or kmap.shape != (self.n_el, 12, 12) or not kmap.flags.c_contiguous:
+        shape = (self.n_el, 12, 12)
+        if kmap.dtype != np.int32 or kmap.shape != shape or not kmap.flags.c_contiguous:
             raise ValueError("kmap must be a C-contiguous int32 array (E, 12, 12)")
         f = np.zeros(self.n_dofs)
         data = np.zeros(int(nnz))
