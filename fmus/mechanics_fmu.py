@@ -333,6 +333,8 @@ class Mechanics(VectorSlave):
             else {"u": np.zeros(0), "rho": np.zeros(0)}
         )
         state["factor.u"], state["factor.rho"] = anchor["u"], anchor["rho"]
+        # the refresh rules' counters (the next solve's refresh depends on them)
+        state["factor.counters"] = anchor.get("counters", np.zeros(0))
         # on-demand outputs not computed yet: the state keeps the density they are
         # computed with (with ``u``), not the outputs (a state is taken at every macro
         # step; the post-processing costs about a quarter of a chord solve)
@@ -364,6 +366,7 @@ class Mechanics(VectorSlave):
             raise FmuError(f"state displacement has {self.u.size} dofs, the model {n_dofs}")
         fu = np.asarray(state.get("factor.u", np.zeros(0)), dtype=float)
         fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
+        fc = np.asarray(state.get("factor.counters", np.zeros(0)), dtype=float)
         if fu.size and fu.shape != (n_dofs,):
             raise FmuError(f"state factorization anchor has {fu.size} dofs, the model {n_dofs}")
         if pending.size:
@@ -389,7 +392,7 @@ class Mechanics(VectorSlave):
             fu = np.zeros(n_dofs) if self.u is None else self.u.copy()
             fr = self.array("rho").copy()
         try:
-            self.solver.set_factor_anchor({"u": fu, "rho": fr})
+            self.solver.set_factor_anchor({"u": fu, "rho": fr, "counters": fc})
         except ValueError as exc:
             raise FmuError(f"state factorization anchor: {exc}") from None
 

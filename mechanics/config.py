@@ -135,9 +135,10 @@ class NewtonConfig:
         that change and tightens as the coupling converges (an inexact Newton
         forcing term). With it the refresh rule ``FactorCache.excess_refresh``
         keeps the factorization fresh enough for one chord iteration per solve.
-        Only for warm solves (a kept factorization, i.e. not the first solve of a
-        solver, which is always solved to the full tolerance); not for stand-alone
-        solves, which would only be accurate to ``forcing``. Example 2 uses 0.1.
+        Only for warm starts: a solve from ``u = 0`` (the first solve of a run, a
+        restored unloaded state) is always solved to the full tolerance. Not for
+        stand-alone solves from a guess, which would only be accurate to
+        ``forcing``. Example 2 uses 0.1.
     factorization
         Sparse factorization of the tangent (:class:`mechanics.newton.FactorCache`):
         ``"auto"`` (default) CHOLMOD supernodal Cholesky when ``cvxopt`` is installed

@@ -565,9 +565,10 @@ def _newton_run(
     inc_hist: list[float] = []
     tol = cfg.atol + cfg.rtol * f_norm
     fast = cache is not None and residual is not None
-    # the forcing stop only for warm solves (a kept factorization: a solve in a
-    # sequence); the first solve of a solver is exact
-    inexact = cfg.forcing > 0.0 and fast and cache.lu is not None
+    # the forcing stop only for warm starts (from a previous solution); a solve from
+    # u = 0 (a cold start: the first solve of a run, a restored unloaded state) is
+    # exact. Decided from the start itself, so a restored state repeats the same way
+    inexact = cfg.forcing > 0.0 and fast and bool(np.any(u[free] != 0.0))
     if fast and full:
         cache.clear()
     chord = fast and not full and (cache.lu is not None or cache.cold_chord)

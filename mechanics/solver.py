@@ -769,12 +769,20 @@ class MechanicsSolver:
         """Anchor of the current tangent factorization: ``{"u", "rho"}`` (empty if none).
 
         Part of a state that must repeat bit for bit after a rollback (the FMU
-        state): give it back to :meth:`set_factor_anchor`.
+        state): give it back to :meth:`set_factor_anchor`. ``"counters"`` holds the
+        refresh rules' counters (``FactorCache.stale_iterations``,
+        ``excess_iterations``), on which the next solve's refresh depends.
         """
-        a = None if self.factor_cache is None else self.factor_cache.anchor
+        cache = self.factor_cache
+        a = None if cache is None else cache.anchor
+        counters = (
+            np.zeros(0)
+            if cache is None
+            else np.array([cache.stale_iterations, cache.excess_iterations], dtype=float)
+        )
         if a is None:
-            return {"u": np.zeros(0), "rho": np.zeros(0)}
-        return {"u": a[0].copy(), "rho": a[1].copy()}
+            return {"u": np.zeros(0), "rho": np.zeros(0), "counters": counters}
+        return {"u": a[0].copy(), "rho": a[1].copy(), "counters": counters}
 
     def set_factor_anchor(self, anchor: dict[str, np.ndarray] | None) -> None:
         """Select the factorization at ``anchor`` (from :meth:`factor_anchor`).
@@ -788,6 +796,13 @@ class MechanicsSolver:
             return
         u = np.asarray(anchor["u"], dtype=float) if anchor else np.zeros(0)
         rho = np.asarray(anchor["rho"], dtype=float) if anchor else np.zeros(0)
+        counters = np.asarray(anchor.get("counters", np.zeros(0)) if anchor else [], dtype=float)
+        if counters.size:
+            if counters.shape != (2,) or not np.all(np.isfinite(counters) & (counters >= 0)):
+                raise ValueError(
+                    f"factor anchor counters must be two counts >= 0, got {counters.tolist()}"
+                )
+            cache.stale_iterations, cache.excess_iterations = (int(c) for c in counters)
         if u.size == 0:
             cache.clear()
             return

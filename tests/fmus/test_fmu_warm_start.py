@@ -273,3 +273,33 @@ def test_factorization_counters_count_and_are_not_rolled_back(open_fmu):
     n2, t2 = m.get(["factorizations", "factorization_time"])
     assert n2 >= n1 and t2 >= t1
     m.slave.freeFMUstate(state)
+
+
+def test_state_carries_the_refresh_counters_and_a_fresh_instance_takes_them(open_fmu):
+    """The refresh rules depend on the counters of past solves: a serialized state carries
+    them (``factor.counters``), so a resumed instance decides its next refresh as the
+    uninterrupted one; bad counters are refused with a message naming them."""
+    a = open_fmu("Mechanics", "cnt")
+    n = len(a.array_vrs("rho"))
+    init_mechanics(a, LATEST, rho=rho_field(n), load=700.0)
+    a.set(load=1600.0)
+    a.slave.doStep(0.0, 0.05)
+    data = bytes(a.slave.serializeFMUstate(a.slave.getFMUstate()))
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        assert z["factor.counters"].shape == (2,)
+        fields = {k: z[k] for k in z.files}
+
+    def with_counters(c) -> bytes:
+        fields["factor.counters"] = np.array(c, dtype=float)
+        buf = io.BytesIO()
+        np.savez(buf, **fields)
+        return buf.getvalue()
+
+    fresh = open_fmu("Mechanics", "cnt2")
+    init_mechanics(fresh, LATEST, rho=rho_field(n), load=700.0)
+    fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(with_counters([3, 5])))
+    again = bytes(fresh.slave.serializeFMUstate(fresh.slave.getFMUstate()))
+    with np.load(io.BytesIO(again), allow_pickle=False) as z:
+        assert z["factor.counters"].tolist() == [3.0, 5.0]
+    with pytest.raises(FMICallException):
+        fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(with_counters([1, -2])))
