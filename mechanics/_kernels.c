@@ -54,6 +54,17 @@ static int nh_log_l3(double lnJ2, double lam, double mu, double *x_out, double *
     return 0;
 }
 
+/* Static condensation of the plane-stress tangent, A_ab33 = A_33ab = s M_ab:
+ * A_abcd -= A_ab33 A_33cd / A_3333 (the derivative including d lambda3 / dF). */
+static void condense(double A[2][2][2][2], const double M[2][2], double s, double A3333)
+{
+    for (int a = 0; a < 2; ++a)
+        for (int b = 0; b < 2; ++b)
+            for (int cc = 0; cc < 2; ++cc)
+                for (int d = 0; d < 2; ++d)
+                    A[a][b][cc][d] -= s * M[a][b] * s * M[cc][d] / A3333;
+}
+
 /* Stress (and tangent) at one point. F[a][J]; P[a][J]; A[a][J][b][L] (may be NULL).
  * psi (may be NULL) is the unweighted energy. Returns 0 if inadmissible. */
 static int point(const double F[2][2], int kind, double lam, double mu, int plane_stress,
@@ -86,15 +97,7 @@ static int point(const double F[2][2], int kind, double lam, double mu, int plan
                             A[a][b][cc][d] = (a == cc && b == d ? mu : 0.0)
                                              + lam * Fit[a][b] * Fit[cc][d]
                                              - c * Fit[cc][b] * Fit[a][d];
-            if (plane_stress) {
-                double s = lam / sqrt(l3sq);
-                double A3333 = mu + (lam - c) / l3sq;
-                for (int a = 0; a < 2; ++a)
-                    for (int b = 0; b < 2; ++b)
-                        for (int cc = 0; cc < 2; ++cc)
-                            for (int d = 0; d < 2; ++d)
-                                A[a][b][cc][d] -= s * Fit[a][b] * s * Fit[cc][d] / A3333;
-            }
+            if (plane_stress) condense(A, Fit, lam / sqrt(l3sq), mu + (lam - c) / l3sq);
         }
         return 1;
     }
@@ -133,15 +136,7 @@ static int point(const double F[2][2], int kind, double lam, double mu, int plan
                         A[a][b][cc][d] = (a == cc ? S[b][d] : 0.0) + lam * F[a][b] * F[cc][d]
                                          + (b == d ? mu * bb[a][cc] : 0.0)
                                          + mu * F[a][d] * F[cc][b];
-        if (plane_stress) {
-            double A3333 = S33 + (lam + 2.0 * mu) * l3 * l3;
-            double s = lam * l3;
-            for (int a = 0; a < 2; ++a)
-                for (int b = 0; b < 2; ++b)
-                    for (int cc = 0; cc < 2; ++cc)
-                        for (int d = 0; d < 2; ++d)
-                            A[a][b][cc][d] -= s * F[a][b] * s * F[cc][d] / A3333;
-        }
+        if (plane_stress) condense(A, F, lam * l3, S33 + (lam + 2.0 * mu) * l3 * l3);
     }
     return 1;
 }
