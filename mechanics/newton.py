@@ -24,8 +24,9 @@ the factorization is kept between Newton iterations and between solves:
   (``_slow``);
 - a chord run that fails is repeated as full Newton before load substepping.
 
-With ``NewtonConfig.forcing > 0`` a run also stops when the residual fell below
-``forcing`` times its initial value (inexact solves inside a coupling loop).
+With ``NewtonConfig.forcing > 0`` a run from a warm start (not from u = 0) also stops,
+after at least one iteration, when the residual fell below ``forcing`` times its
+initial value (inexact solves inside a coupling loop).
 
 Converged results agree with the plain path within the Newton tolerance; the
 result reports iterations (linear solves) and residuals as before, and the
@@ -650,7 +651,7 @@ def _newton_run(
                     and K is None
                     and it >= 1
                     and res > tol
-                    and _slow(res_hist, r, cache, max(tol, cfg.forcing * res_hist[0]))
+                    and _slow(res_hist, r, cache, max(tol, inexact * cfg.forcing * res_hist[0]))
                 ):
                     # slow chord contraction: new tangent at the best iterate so far
                     # (unless the last step was already a Newton step from it)

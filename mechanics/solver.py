@@ -214,9 +214,8 @@ class MechanicsSolver:
             el = np.flatnonzero(mask)
             if el.size:
                 self._groups.append((law, el, lam[el, None], mu[el, None]))
-        # mesh-only data of the residual kernel: t * dx * grad N, (6, 2, E, Q)
-        # the same operators laid out per element for batched matmuls (E, 6, 2 Q), and
-        # the element dofs in (E, 12) order: the gradient and the assembly of the
+        # the shape-function gradients laid out per element for batched matmuls
+        # (E, 6, 2 Q), and the element dofs in (E, 12) order: the gradient and the assembly of the
         # residual are then (2 x 6) @ (6 x 2Q) and (6 x 2Q) @ (2Q x 2) per element,
         # 3-4 times faster than the einsum contractions at paper size
         # (the C kernels use _dN_e in place; _B_e = t dx _dN_e, of the numpy residual,
