@@ -26,6 +26,16 @@ pytestmark = pytest.mark.fmu
 
 SHORT_GROWTH = ["--set", "time.t_end=0.1", "--set", "time.output_times=[0.05, 0.1]"]
 SHORT_ACTIVITIES = ["--set", "time.dt=0.1", "--set", "time.t_end=0.2"]
+#: A resumed run against the uninterrupted one. Example 2 solves the mechanics inexactly
+#: inside the coupling loop (``mechanics.newton.forcing = 0.1``), so a resumed step that
+#: starts differently from the live one shows the difference at the forcing level, not at
+#: round-off. Seen once in CI: the kill landed in the step-1 checkpoint write (a leftover
+#: temporary file), the resume redid step 1 from the initial checkpoint and made 4 instead
+#: of 5 factorizations in it; the zones then agreed to 3e-8. The guarantee is the coupling
+#: tolerance (relative 1e-6), and for the stress and strain of a nearly unloaded zone
+#: absolutely 1e-6 MPa and 1e-9.
+RESUMED = 1e-6
+RESUMED_ABS = {"von_mises": 1e-6, "strain": 1e-9}
 
 
 def _run(args: list[str]) -> None:
@@ -232,7 +242,10 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     assert [(r["step"], r["zone"]) for r in a] == [(r["step"], r["zone"]) for r in b]
     for ra, rb in zip(a, b, strict=True):
         for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
-            assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12), (ra, k)
+            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=RESUMED_ABS.get(k, 1e-12)), (
+                ra,
+                k,
+            )
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
     assert len(read_csv(out / "coupling.csv")) == 2  # no step lost, none repeated
@@ -290,7 +303,10 @@ def test_killed_parallel_run_resumes_to_the_same_result(example2, tmp_path):
     ]
     for ra, rb in zip(a, b, strict=True):
         for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
-            assert ra[k] == pytest.approx(rb[k], rel=1e-9, abs=1e-12), (ra, k)
+            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=RESUMED_ABS.get(k, 1e-12)), (
+                ra,
+                k,
+            )
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
     coupling = read_csv(out / "coupling.csv")  # no step lost, none repeated
