@@ -26,16 +26,12 @@ pytestmark = pytest.mark.fmu
 
 SHORT_GROWTH = ["--set", "time.t_end=0.1", "--set", "time.output_times=[0.05, 0.1]"]
 SHORT_ACTIVITIES = ["--set", "time.dt=0.1", "--set", "time.t_end=0.2"]
-#: A resumed run against the uninterrupted one. Example 2 solves the mechanics inexactly
-#: inside the coupling loop (``mechanics.newton.forcing = 0.1``), so a resumed step that
-#: starts differently from the live one shows the difference at the forcing level, not at
-#: round-off. Seen once in CI: the kill landed in the step-1 checkpoint write (a leftover
-#: temporary file), the resume redid step 1 from the initial checkpoint and made 4 instead
-#: of 5 factorizations in it; the zones then agreed to 3e-8. The guarantee is the coupling
-#: tolerance (relative 1e-6), and for the stress and strain of a nearly unloaded zone
-#: absolutely 1e-6 MPa and 1e-9.
-RESUMED = 1e-6
-RESUMED_ABS = {"von_mises": 1e-6, "strain": 1e-9}
+#: A resumed FMU run against the uninterrupted one: the FMU state carries the
+#: displacement, the factorization anchor and the refresh counters, so the resumed run
+#: takes the same path, also with example 2's inexact mechanics solves (where a
+#: different start would show at the forcing level, ~1e-8, not at round-off).
+RESUMED = 1e-9
+RESUMED_ABS: dict[str, float] = {}
 
 
 def _run(args: list[str]) -> None:
@@ -221,6 +217,38 @@ def _kill_after_first_step(cmd: list[str], out: Path, poll=None) -> int:
     finally:
         proc.wait()
     return proc.pid
+
+
+def test_run_killed_before_its_first_step_resumes_to_the_same_result(example2, tmp_path):
+    """Kill a run as soon as its initial checkpoint exists (before step 1 is done): the
+    resume starts from the unloaded initial state, which has no factorization, and must
+    start its first solve as the live run did (once it factorized there, which changed
+    the refresh bookkeeping and, with inexact solves, step 1 by 3e-8)."""
+    import shutil
+
+    out = tmp_path / "early"
+    shutil.copytree(example2 / "fmus" / "hf", out / "fmus" / "hf")
+    cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
+    cmd += [*SHORT_GROWTH, "--set", 'variants=["hf"]', "-q", "--no-figures"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 600
+    try:
+        while time.monotonic() < deadline and not (out / "state" / "hf.npz").is_file():
+            if proc.poll() is not None:
+                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait()
+    done = read_csv(out / "coupling.csv") if (out / "coupling.csv").is_file() else []
+    assert len(done) == 0, "the run must be killed before its first step"
+    _run(["--resume", str(out), "--no-figures"])
+    a = read_csv(out / "zones.csv")
+    b = [r for r in read_csv(example2 / "zones.csv") if r["femur"] == "hf"]
+    assert [(r["step"], r["zone"]) for r in a] == [(r["step"], r["zone"]) for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
+            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=1e-12), (ra, k)
 
 
 def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
