@@ -351,7 +351,9 @@ class Mechanics(VectorSlave):
         from an in-memory state: then the latest solution stays the Newton start and
         the current factorization is kept. A deserialized state (a checkpoint, maybe
         from another process) or a restore before any step, or one that rebuilt the
-        solver, is always restored exactly.
+        solver, is always restored exactly. A state without a factorization (the
+        unloaded initial state) leaves none with ``warm_start`` = 1, as the live run
+        had none there; with ``warm_start`` = 0 one is made at the state itself.
         """
         u = np.asarray(state["u"], dtype=float)
         self.u = u.copy() if u.size else None
