@@ -40,6 +40,7 @@ from __future__ import annotations
 import io
 import os
 import signal
+import sys
 import threading
 import time as _time
 from collections.abc import Callable
@@ -790,6 +791,21 @@ class _Run:
 _THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def _host_sys_path() -> list[str]:
+    """``sys.path`` without the ``resources/`` folders of FMUs loaded in this process.
+
+    A pythonfmu slave runs in the host's interpreter and puts its FMU's ``resources/``
+    first on ``sys.path``; the host's own packages are pinned in ``sys.modules``
+    (``orchestrator.participants._pin_host_packages``), but a spawned process starts with
+    the path alone.
+    """
+    return [
+        p
+        for p in sys.path
+        if not (Path(p).name == "resources" and (Path(p).parent / "modelDescription.xml").is_file())
+    ]
+
+
 class _Stop(BaseException):
     """A worker is told to stop (not an Exception: no step or retry logic catches it)."""
 
@@ -1017,8 +1033,14 @@ class _Parallel:
             # SIG_IGN is inherited through exec: a Ctrl-C during the start cannot reach
             # the worker before it ignores SIGINT itself
             old_int = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        saved_path = list(sys.path)
         try:
             os.environ.update({k: "1" for k in _THREAD_VARS})
+            # spawned workers start with this sys.path: without the resources folders
+            # of FMUs loaded in this process, or they would import the FMU's copies of
+            # the project packages (an FMU builder from such a copy looks for the
+            # project inside the FMU)
+            sys.path[:] = _host_sys_path()
             for i in range(self.n_workers):
                 parent_conn, child_conn = ctx.Pipe(duplex=True)
                 proc = ctx.Process(
@@ -1038,6 +1060,7 @@ class _Parallel:
                 child_conn.close()
                 self.workers.append(_Worker(proc, parent_conn))
         finally:
+            sys.path[:] = saved_path
             for k, v in saved.items():
                 if v is None:
                     os.environ.pop(k, None)

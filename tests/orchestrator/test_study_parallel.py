@@ -209,3 +209,22 @@ def test_progress_bar_shows_every_running_femur(capsys):
     bar(ev("fp", 2, 4))
     assert bar.bar.postfix.startswith("femur=fp") and bar.bar.n == 4
     bar.close()
+
+
+def test_workers_start_without_the_resources_folders_of_loaded_fmus(tmp_path, monkeypatch):
+    """A pythonfmu slave loaded in this process puts its FMU's resources/ first on sys.path;
+    spawned workers start with the path alone and would import the FMU's copies of the
+    project packages (seen: a worker's FMU builder looked for the project inside an FMU)."""
+    import sys
+
+    from orchestrator.study import _host_sys_path
+
+    fmu = tmp_path / "Biology_unzipped"
+    (fmu / "resources").mkdir(parents=True)
+    (fmu / "modelDescription.xml").write_text("<fmiModelDescription/>")
+    other = tmp_path / "resources"  # a folder named resources that is not an FMU's
+    other.mkdir()
+    monkeypatch.setattr(sys, "path", [str(fmu / "resources"), str(other), *sys.path])
+    clean = _host_sys_path()
+    assert str(fmu / "resources") not in clean
+    assert clean[0] == str(other) and clean[1:] == sys.path[2:]
