@@ -227,4 +227,9 @@ def test_workers_start_without_the_resources_folders_of_loaded_fmus(tmp_path, mo
     monkeypatch.setattr(sys, "path", [str(fmu / "resources"), str(other), *sys.path])
     clean = _host_sys_path()
     assert str(fmu / "resources") not in clean
-    assert clean[0] == str(other) and clean[1:] == sys.path[2:]
+    assert clean[0] == str(other)
+    # only FMU resources folders are dropped (this session may have loaded FMUs too),
+    # the order of the rest is kept
+    assert clean == [p for p in sys.path if p in clean]
+    for p in set(sys.path) - set(clean):
+        assert Path(p).name == "resources" and (Path(p).parent / "modelDescription.xml").is_file()
