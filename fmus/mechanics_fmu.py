@@ -387,20 +387,14 @@ class Mechanics(VectorSlave):
         if keep_latest:
             return
         self._latest = None  # exact restore: the next step starts from the state's u
-        if fu.size == 0 and self.warm_start_latest:
+        if fu.size == 0 and not self.warm_start_latest:
             # no factorization in that state (e.g. the unloaded initial state, whose
-            # equilibrium needs none): none now either, so the next solve starts as it
-            # did after that state in the live run (a factorization made here would
-            # change the refresh rules' bookkeeping and, with inexact solves, the path)
-            try:
-                self.solver.set_factor_anchor({"u": fu, "rho": fr, "counters": fc})
-            except ValueError as exc:
-                raise FmuError(f"state factorization anchor: {exc}") from None
-            return
-        if fu.size == 0:
-            # state mode: factorize at the state itself, a deterministic choice that
-            # repeated restores of the same state find kept (full Newton every time
-            # otherwise)
+            # equilibrium needs none). State mode: factorize at the state itself, a
+            # deterministic choice that repeated restores of the same state find kept
+            # (full Newton every time otherwise). Latest mode: none now either (the
+            # empty anchor clears), so the next solve starts as it did after that state
+            # in the live run (a factorization made here would change the refresh
+            # rules' bookkeeping and, with inexact solves, the path)
             fu = np.zeros(n_dofs) if self.u is None else self.u.copy()
             fr = self.array("rho").copy()
         try:

@@ -31,7 +31,6 @@ SHORT_ACTIVITIES = ["--set", "time.dt=0.1", "--set", "time.t_end=0.2"]
 #: takes the same path, also with example 2's inexact mechanics solves (where a
 #: different start would show at the forcing level, ~1e-8, not at round-off).
 RESUMED = 1e-9
-RESUMED_ABS: dict[str, float] = {}
 
 
 def _run(args: list[str]) -> None:
@@ -194,8 +193,8 @@ def test_malformed_scenario_is_rejected_naming_the_key(tmp_path, capsys):
     assert not (tmp_path / "b" / "zones.csv").exists()
 
 
-def _kill_after_first_step(cmd: list[str], out: Path, poll=None) -> int:
-    """Start ``cmd``, SIGKILL it once ``out/coupling.csv`` has a row; returns its pid.
+def _kill_when(cmd: list[str], ready, poll=None, interval: float = 0.1) -> int:
+    """Start ``cmd``, SIGKILL it once ``ready()`` is true; returns its pid.
 
     ``poll(pid)`` is called at every look (and once more just before the kill).
     """
@@ -205,18 +204,32 @@ def _kill_after_first_step(cmd: list[str], out: Path, poll=None) -> int:
         while time.monotonic() < deadline:
             if poll is not None:
                 poll(proc.pid)
-            coupling = out / "coupling.csv"
-            if coupling.is_file() and len(read_csv(coupling)) >= 1:
+            if ready():
                 break
             if proc.poll() is not None:
                 pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
-            time.sleep(0.1)
+            time.sleep(interval)
         if poll is not None:
             poll(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
     finally:
         proc.wait()
     return proc.pid
+
+
+def _kill_after_first_step(cmd: list[str], out: Path, poll=None) -> int:
+    """Start ``cmd``, SIGKILL it once ``out/coupling.csv`` has a row; returns its pid."""
+    coupling = out / "coupling.csv"
+    return _kill_when(cmd, lambda: coupling.is_file() and len(read_csv(coupling)) >= 1, poll)
+
+
+def _assert_same_zones(a: list[dict], b: list[dict]) -> None:
+    """zones.csv rows of a resumed run against the uninterrupted run's (relative RESUMED)."""
+    key = ("femur", "step", "zone")
+    assert [tuple(r[k] for k in key) for r in a] == [tuple(r[k] for k in key) for r in b]
+    for ra, rb in zip(a, b, strict=True):
+        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
+            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=1e-12), (ra, k)
 
 
 def test_run_killed_before_its_first_step_resumes_to_the_same_result(example2, tmp_path):
@@ -230,25 +243,12 @@ def test_run_killed_before_its_first_step_resumes_to_the_same_result(example2, t
     shutil.copytree(example2 / "fmus" / "hf", out / "fmus" / "hf")
     cmd = [sys.executable, "-m", "orchestrator.cli", "run", "example2", "--out", str(out)]
     cmd += [*SHORT_GROWTH, "--set", 'variants=["hf"]', "-q", "--no-figures"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    deadline = time.monotonic() + 600
-    try:
-        while time.monotonic() < deadline and not (out / "state" / "hf.npz").is_file():
-            if proc.poll() is not None:
-                pytest.fail(f"run ended before it was killed: {proc.stderr.read().decode()}")
-            time.sleep(0.01)
-        os.kill(proc.pid, signal.SIGKILL)
-    finally:
-        proc.wait()
+    _kill_when(cmd, (out / "state" / "hf.npz").is_file, interval=0.01)
     done = read_csv(out / "coupling.csv") if (out / "coupling.csv").is_file() else []
     assert len(done) == 0, "the run must be killed before its first step"
     _run(["--resume", str(out), "--no-figures"])
-    a = read_csv(out / "zones.csv")
     b = [r for r in read_csv(example2 / "zones.csv") if r["femur"] == "hf"]
-    assert [(r["step"], r["zone"]) for r in a] == [(r["step"], r["zone"]) for r in b]
-    for ra, rb in zip(a, b, strict=True):
-        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
-            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=1e-12), (ra, k)
+    _assert_same_zones(read_csv(out / "zones.csv"), b)
 
 
 def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
@@ -265,15 +265,8 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     assert done == 1, "the run must be killed midway"
     assert json.loads((out / "summary.json").read_text())["status"] == "running"
     _run(["--resume", str(out), "--no-figures"])
-    a = [r for r in read_csv(out / "zones.csv")]
     b = [r for r in read_csv(example2 / "zones.csv") if r["femur"] == "hf"]
-    assert [(r["step"], r["zone"]) for r in a] == [(r["step"], r["zone"]) for r in b]
-    for ra, rb in zip(a, b, strict=True):
-        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
-            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=RESUMED_ABS.get(k, 1e-12)), (
-                ra,
-                k,
-            )
+    _assert_same_zones(read_csv(out / "zones.csv"), b)
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
     assert len(read_csv(out / "coupling.csv")) == 2  # no step lost, none repeated
@@ -325,16 +318,7 @@ def test_killed_parallel_run_resumes_to_the_same_result(example2, tmp_path):
         time.sleep(0.2)
     assert not any(_running(p) for p in children), "processes outlived their parent"
     _run(["--resume", str(out), "--no-figures", "--jobs", "2"])
-    a, b = read_csv(out / "zones.csv"), read_csv(example2 / "zones.csv")
-    assert [(r["femur"], r["step"], r["zone"]) for r in a] == [
-        (r["femur"], r["step"], r["zone"]) for r in b
-    ]
-    for ra, rb in zip(a, b, strict=True):
-        for k in ("rho", "psi", "stimulus", "von_mises", "strain"):
-            assert ra[k] == pytest.approx(rb[k], rel=RESUMED, abs=RESUMED_ABS.get(k, 1e-12)), (
-                ra,
-                k,
-            )
+    _assert_same_zones(read_csv(out / "zones.csv"), read_csv(example2 / "zones.csv"))
     s = json.loads((out / "summary.json").read_text())
     assert s["status"] == "complete"
     coupling = read_csv(out / "coupling.csv")  # no step lost, none repeated
