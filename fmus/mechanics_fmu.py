@@ -335,6 +335,10 @@ class Mechanics(VectorSlave):
         state["factor.u"], state["factor.rho"] = anchor["u"], anchor["rho"]
         # the refresh rules' counters (the next solve's refresh depends on them)
         state["factor.counters"] = anchor.get("counters", np.zeros(0))
+        # the digest of the last accepted solve: a step that repeats it from its
+        # solution does no work (the first coupling iteration of a step at an unchanged
+        # load and density), after a restore as in the live run
+        state["factor.accepted"] = anchor.get("accepted", np.zeros(0, dtype=np.uint8))
         # on-demand outputs not computed yet: the state keeps the density they are
         # computed with (with ``u``), not the outputs (a state is taken at every macro
         # step; the post-processing costs about a quarter of a chord solve)
@@ -369,6 +373,7 @@ class Mechanics(VectorSlave):
         fu = np.asarray(state.get("factor.u", np.zeros(0)), dtype=float)
         fr = np.asarray(state.get("factor.rho", np.zeros(0)), dtype=float)
         fc = np.asarray(state.get("factor.counters", np.zeros(0)), dtype=float)
+        fa = np.asarray(state.get("factor.accepted", np.zeros(0)))
         if fu.size and fu.shape != (n_dofs,):
             raise FmuError(f"state factorization anchor has {fu.size} dofs, the model {n_dofs}")
         if pending.size:
@@ -398,7 +403,7 @@ class Mechanics(VectorSlave):
             fu = np.zeros(n_dofs) if self.u is None else self.u.copy()
             fr = self.array("rho").copy()
         try:
-            self.solver.set_factor_anchor({"u": fu, "rho": fr, "counters": fc})
+            self.solver.set_factor_anchor({"u": fu, "rho": fr, "counters": fc, "accepted": fa})
         except ValueError as exc:
             raise FmuError(f"state factorization anchor: {exc}") from None
 

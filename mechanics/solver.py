@@ -19,6 +19,7 @@ the load boundary: ``int_load t * (load / (t * L)) (cos a, sin a) . v ds``.
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,6 +42,43 @@ from .projection import NodalP1, p1_at_quadrature
 
 #: Linear-solver strategies of :class:`MechanicsSolver` (see ``linear_solver``).
 LINEAR_SOLVERS = ("reuse", "newton", "plain")
+
+
+def _problem_digest(u0: np.ndarray, rho: np.ndarray, f_ext: np.ndarray, fixed: np.ndarray) -> bytes:
+    """SHA-1 of a solve's inputs (initial guess, density, force, fixed values), 20 bytes."""
+    h = hashlib.sha1()
+    for a in (u0, rho, f_ext, fixed):
+        a = np.ascontiguousarray(a, dtype=float)
+        h.update(np.int64(a.size).tobytes())
+        h.update(a)
+    return h.digest()
+
+
+class _Accepted:
+    """The last solve accepted on the fast path: its inputs and solution (``u``).
+
+    A solve whose initial guess is that solution, with the same density, force and
+    fixed values, is the same problem started at its accepted answer: it returns
+    it at once (0 iterations). After a state restore only the digest of the
+    problem is known (``arrays`` None); it is compared with a digest of the inputs.
+    """
+
+    def __init__(self, arrays: tuple[np.ndarray, ...] | None, digest: bytes | None = None):
+        self.arrays = arrays  # (u, rho, f_ext, fixed values)
+        self._digest = digest
+
+    @property
+    def digest(self) -> bytes:
+        if self._digest is None:
+            self._digest = _problem_digest(*self.arrays)
+        return self._digest
+
+    def matches(self, u0, rho, f_ext, fixed) -> bool:
+        if self.arrays is None:
+            return _problem_digest(u0, rho, f_ext, fixed) == self._digest
+        return all(
+            np.array_equal(a, b) for a, b in zip(self.arrays, (u0, rho, f_ext, fixed), strict=True)
+        )
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
@@ -149,6 +187,8 @@ class MechanicsSolver:
                 cold_chord=linear_solver == "reuse", backend=config.newton.factorization
             )
         )
+        #: the last solve accepted on the fast path (see :class:`_Accepted`)
+        self._accepted: _Accepted | None = None
         self.tmesh, self.config = tmesh, config
         tmesh.validate()
         missing = [r for r in tmesh.regions if r not in config.materials]
@@ -740,6 +780,20 @@ class MechanicsSolver:
 
         cache = self.factor_cache
         if cache is not None:
+            acc = self._accepted
+            if acc is not None and acc.matches(u0, rho, f_ext, fixed_vals):
+                # the same problem again, started at its accepted solution (e.g. the
+                # first coupling iteration of a step that repeats the last input of
+                # the previous one at the same load): no work, the same answer
+                res = NewtonResult(
+                    converged=True,
+                    iterations=0,
+                    residual_norms=(),
+                    increment_norms=(),
+                    message="initial guess is the accepted solution of the same problem",
+                )
+                return MechanicsSolution(u=u0.copy(), newton=res)
+            self._accepted = None
             cache.context = rho
             if self.linear_solver == "newton":
                 cache.clear()
@@ -760,6 +814,8 @@ class MechanicsSolver:
             cache=cache,
             residual=None if cache is None else residual,
         )
+        if cache is not None and res.converged:
+            self._accepted = _Accepted((u.copy(), rho.copy(), f_ext.copy(), fixed_vals.copy()))
         if raise_on_failure and not res.converged:
             raise NewtonConvergenceError(f"mechanics Newton failed: {res.message}", res)
         return MechanicsSolution(u=u, newton=res)
@@ -770,7 +826,9 @@ class MechanicsSolver:
         Part of a state that must repeat bit for bit after a rollback (the FMU
         state): give it back to :meth:`set_factor_anchor`. ``"counters"`` holds the
         refresh rules' counters (``FactorCache.stale_iterations``,
-        ``excess_iterations``), on which the next solve's refresh depends.
+        ``excess_iterations``), on which the next solve's refresh depends;
+        ``"accepted"`` the 20-byte digest (uint8) of the last accepted solve's problem
+        (empty if none), whose repetition from its solution does no work.
         """
         cache = self.factor_cache
         a = None if cache is None else cache.anchor
@@ -779,20 +837,34 @@ class MechanicsSolver:
             if cache is None
             else np.array([cache.stale_iterations, cache.excess_iterations], dtype=float)
         )
+        acc = self._accepted
+        accepted = (
+            np.zeros(0, dtype=np.uint8)
+            if acc is None
+            else np.frombuffer(acc.digest, dtype=np.uint8).copy()
+        )
         if a is None:
-            return {"u": np.zeros(0), "rho": np.zeros(0), "counters": counters}
-        return {"u": a[0].copy(), "rho": a[1].copy(), "counters": counters}
+            return {"u": np.zeros(0), "rho": np.zeros(0), "counters": counters, "accepted": accepted}
+        return {"u": a[0].copy(), "rho": a[1].copy(), "counters": counters, "accepted": accepted}
 
     def set_factor_anchor(self, anchor: dict[str, np.ndarray] | None) -> None:
         """Select the factorization at ``anchor`` (from :meth:`factor_anchor`).
 
         A kept factorization with that anchor is selected; otherwise the tangent is
         assembled and factorized there. An empty anchor deselects (the next solve is
-        full Newton). No effect with ``linear_solver="plain"``.
+        full Newton). ``"accepted"`` restores the digest of the last accepted solve
+        (none when absent or empty). No effect with ``linear_solver="plain"``.
         """
         cache = self.factor_cache
         if cache is None:
             return
+        accepted = np.asarray(anchor.get("accepted", []) if anchor else [])
+        if accepted.size not in (0, 20) or not np.all(
+            np.isfinite(accepted) & (accepted >= 0) & (accepted <= 255) & (accepted % 1 == 0)
+        ):
+            raise ValueError(
+                f"factor anchor 'accepted' must be a 20-byte digest, got {accepted.size} values"
+            )
         u = np.asarray(anchor["u"], dtype=float) if anchor else np.zeros(0)
         rho = np.asarray(anchor["rho"], dtype=float) if anchor else np.zeros(0)
         counters = np.asarray(anchor.get("counters", np.zeros(0)) if anchor else [], dtype=float)
@@ -802,6 +874,9 @@ class MechanicsSolver:
                     f"factor anchor counters must be two counts >= 0, got {counters.tolist()}"
                 )
             cache.stale_iterations, cache.excess_iterations = (int(c) for c in counters)
+        self._accepted = (
+            _Accepted(None, bytes(accepted.astype(np.uint8))) if accepted.size else None
+        )
         if u.size == 0:
             cache.clear()
             return

@@ -462,6 +462,9 @@ class _Master:
         self.monitor = ConvergenceMonitor(cfg.measures, cfg.combine)
         self._x_prev: np.ndarray | None = None
         self._h_prev = 0.0
+        #: the input of the last iteration of the previous step, if it converged: the
+        #: first iterate of the next step (see :meth:`step`)
+        self._x_last: np.ndarray | None = None
         self._rlo, self._rhi = rlo, rhi
 
     def get_state(self) -> dict[str, np.ndarray]:
@@ -475,6 +478,7 @@ class _Master:
         d = dict(self.acc.get_state())
         d["master.h_prev"] = np.array(self._h_prev, dtype=float)
         d["master.x_prev"] = np.zeros(0) if self._x_prev is None else self._x_prev.copy()
+        d["master.x_last"] = np.zeros(0) if self._x_last is None else self._x_last.copy()
         return d
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
@@ -486,6 +490,10 @@ class _Master:
         self._h_prev = float(np.asarray(state.get("master.h_prev", 0.0)))
         xp = np.asarray(state.get("master.x_prev", np.zeros(0)), dtype=float)
         self._x_prev = xp.copy() if xp.size else None
+        xl = np.asarray(state.get("master.x_last", np.zeros(0)), dtype=float)
+        if xl.size and not np.all(np.isfinite(xl)):
+            raise CouplingConfigError("master state master.x_last is not finite")
+        self._x_last = xl.copy() if xl.size else None
 
     def _local_gain(self, rho_in: np.ndarray, psi: np.ndarray) -> np.ndarray | None:
         """``min(1 / (1 - D), omega)`` of the local diagonal Jacobian (None: no hint)."""
@@ -542,6 +550,13 @@ class _Master:
             x = self.rho.copy()
         else:
             x = self.psi.copy()
+        if iterative and cfg.extrapolation == 0 and self._x_last is not None:
+            # the previous step converged at the input x_last: start this one there
+            # rather than at its output (the two differ within the tolerance). With
+            # mechanics first at an unchanged load, the first mechanics solve is then
+            # the last one repeated, which the solver answers without work
+            if self._x_last.shape == x.shape:
+                x = self._x_last.copy()
         if iterative and cfg.extrapolation == 1 and self._x_prev is not None:
             if self._x_prev.shape == x.shape and self._h_prev:
                 x = self.acc._clip(x + (H / self._h_prev) * (x - self._x_prev))
@@ -614,6 +629,7 @@ class _Master:
             x = self.acc.update(x, x_out)
             omegas.append(self.acc.omega)
         self.acc.end_step(status == "converged")
+        self._x_last = x.copy() if iterative and status == "converged" else None
         if not gs:
             self._x_prev = x_start
         elif mf:

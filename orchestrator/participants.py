@@ -184,18 +184,19 @@ class MechanicsParticipant:
         state = (self.rho.copy(), self.u.copy(), self.psi.copy())
         if self.warm_start == "state" and hasattr(self.solver, "factor_anchor"):
             # the solver's factorization anchor is part of the state (as in the FMU), so
-            # a rolled-back step repeats bit for bit; two more arrays
+            # a rolled-back step repeats bit for bit; three more arrays (the last one the
+            # digest of the last accepted solve)
             anchor = self.solver.factor_anchor()
-            state += (anchor["u"], anchor["rho"])
+            state += (anchor["u"], anchor["rho"], anchor.get("accepted", np.zeros(0)))
         return state
 
     def restore_state(self, state: Any) -> None:  # noqa: D102
         self.rho, self.u, self.psi = (np.array(a, dtype=float) for a in state[:3])
-        if len(state) == 5:
+        if len(state) == 6:
             fu, fr = np.asarray(state[3]), np.asarray(state[4])
             if fu.size == 0:  # no factorization in that state: factorize at it (as the FMU)
                 fu, fr = self.u, self.rho
-            self.solver.set_factor_anchor({"u": fu, "rho": fr})
+            self.solver.set_factor_anchor({"u": fu, "rho": fr, "accepted": np.asarray(state[5])})
 
     def terminate(self) -> None:  # noqa: D102
         pass

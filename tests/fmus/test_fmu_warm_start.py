@@ -303,3 +303,42 @@ def test_state_carries_the_refresh_counters_and_a_fresh_instance_takes_them(open
         assert z["factor.counters"].tolist() == [3.0, 5.0]
     with pytest.raises(FMICallException):
         fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(with_counters([1, -2])))
+
+
+def test_a_repeated_problem_does_no_work_also_after_a_deserialized_restore(open_fmu):
+    """The same inputs again from the accepted solution: 0 Newton iterations, the same psi.
+
+    The master starts a step at the last input of the previous one, so at an unchanged
+    load the first mechanics step repeats the last one. The state carries the digest of
+    the last accepted solve (``factor.accepted``): a fresh instance restored from a
+    serialized state skips that repetition as the live one does; a bad digest is an error.
+    """
+    a = open_fmu("Mechanics", "acc")
+    n = len(a.array_vrs("rho"))
+    init_mechanics(a, LATEST, rho=rho_field(n), load=900.0)
+    a.set(load=1400.0)
+    a.set_array("rho", rho_field(n, 1.02))
+    a.slave.doStep(0.0, 0.05)
+    assert newton_iterations(a) >= 1
+    psi1 = a.get_array("psi")
+    data = bytes(a.slave.serializeFMUstate(a.slave.getFMUstate()))
+    with np.load(io.BytesIO(data), allow_pickle=False) as z:
+        assert z["factor.accepted"].shape == (20,)
+        fields = {k: z[k] for k in z.files}
+    a.slave.doStep(0.05, 0.05)  # same inputs
+    assert newton_iterations(a) == 0
+    assert np.array_equal(a.get_array("psi"), psi1)
+    fresh = open_fmu("Mechanics", "acc2")
+    fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(data))
+    fresh.slave.doStep(0.05, 0.05)
+    assert newton_iterations(fresh) == 0
+    assert np.array_equal(fresh.get_array("psi"), psi1)
+    # another load is another problem
+    fresh.set(load=1500.0)
+    fresh.slave.doStep(0.1, 0.05)
+    assert newton_iterations(fresh) >= 1
+    fields["factor.accepted"] = np.arange(5, dtype=np.uint8)
+    buf = io.BytesIO()
+    np.savez(buf, **fields)
+    with pytest.raises(FMICallException):
+        fresh.slave.setFMUstate(fresh.slave.deSerializeFMUstate(buf.getvalue()))

@@ -96,6 +96,41 @@ def test_factor_anchor_reselects_the_same_factorization_bit_for_bit():
     assert np.array_equal(first.u, third.u)
 
 
+def test_the_same_problem_from_its_accepted_solution_does_no_work():
+    """A solve started at the accepted solution of the same inputs returns it (0 iterations).
+
+    Any other input (load, density, initial guess) is solved; the plain path (the
+    reference) always solves; the digest in the factor anchor restores the rule in
+    another solver, and a bad digest is refused with a message naming it.
+    """
+    plain, fast = _pair()
+    rho = nonuniform_density(fast)
+    a = fast.solve(rho, 5.0, -60.0)
+    n_fact = fast.factor_cache.factorizations
+    again = fast.solve(rho, 5.0, -60.0, u0=a.u)
+    assert again.newton.converged and again.newton.iterations == 0
+    assert again.newton.message.startswith("initial guess is the accepted solution")
+    assert np.array_equal(again.u, a.u) and again.u is not a.u
+    assert fast.factor_cache.factorizations == n_fact
+    assert not fast.solve(rho, 5.5, -60.0, u0=a.u).newton.message.startswith("initial guess")
+    b = fast.solve(rho * 1.01, 5.0, -60.0, u0=a.u)
+    assert b.newton.iterations >= 1
+    assert fast.solve(rho * 1.01, 5.0, -60.0, u0=b.u).newton.iterations == 0
+    anchor = fast.factor_anchor()
+    assert anchor["accepted"].shape == (20,) and anchor["accepted"].dtype == np.uint8
+    p = plain.solve(rho, 5.0, -60.0)
+    assert not plain.solve(rho, 5.0, -60.0, u0=p.u).newton.message.startswith("initial guess")
+    # a fresh solver given the anchor (a restored state) knows the accepted problem
+    _, other = _pair()
+    other.set_factor_anchor(anchor)
+    hit = other.solve(rho * 1.01, 5.0, -60.0, u0=b.u)
+    assert hit.newton.iterations == 0 and np.array_equal(hit.u, b.u)
+    other.set_factor_anchor({**anchor, "accepted": np.zeros(0)})
+    assert other.solve(rho * 1.01, 5.0, -60.0, u0=b.u).newton.message.startswith("converged")
+    with pytest.raises(ValueError, match="accepted"):
+        other.set_factor_anchor({**anchor, "accepted": np.arange(5)})
+
+
 def test_bad_linear_solver_is_named():
     with pytest.raises(ValueError, match="linear_solver"):
         MechanicsSolver(mixed_mesh(2, 1), MechanicsConfig(), linear_solver="fast")

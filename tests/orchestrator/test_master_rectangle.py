@@ -246,3 +246,39 @@ def test_linear_extrapolation_reduces_iterations(solver):
     base = run(solver, tight(1e-8, acceleration="iqn_ils")).mean_iterations
     extra = run(solver, tight(1e-8, acceleration="iqn_ils", extrapolation=1)).mean_iterations
     assert extra < base, (extra, base)
+
+
+@pytest.mark.parametrize("scheme", ["gauss_seidel", "jacobi"])
+def test_a_step_starts_at_the_last_input_and_its_first_solve_does_no_work(solver, scheme):
+    """After a converged step the next one starts at the input its last iteration had.
+
+    At an unchanged load the first mechanics solve of the step is then the last one
+    repeated: the solver returns its accepted solution without iterating. The result
+    is still the monolithic one (the start moves within the tolerance).
+    """
+    calls = []
+    orig = MechanicsParticipant.do_step
+
+    def do_step(self, t, H):
+        orig(self, t, H)
+        calls.append((t, self.rho.copy(), self.last_newton.message))
+
+    MechanicsParticipant.do_step = do_step
+    try:
+        # the reference with a solver of its own (its solves are other problems)
+        ref = mono(MechanicsSolver(solver.tmesh, solver.config))
+        res = run(solver, tight(scheme=scheme, reference="monolithic"), reference=ref)
+    finally:
+        MechanicsParticipant.do_step = orig
+    assert all(s.status == "converged" for s in res.steps)
+    assert np.all(np.array([s.reference_diff["rho"] for s in res.steps]) < 1e-8)
+    firsts = [i for i, c in enumerate(calls) if i == 0 or c[0] != calls[i - 1][0]]
+    unchanged = 0
+    for i in firsts[1:]:
+        t = calls[i][0]
+        H = TIME.dt
+        assert np.array_equal(calls[i][1], calls[i - 1][1])  # the previous step's last input
+        if load(t + H) == load(t):
+            assert calls[i][2].startswith("initial guess is the accepted solution"), t
+            unchanged += 1
+    assert unchanged >= 5

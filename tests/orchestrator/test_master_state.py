@@ -88,6 +88,7 @@ def test_continued_run_repeats_the_uninterrupted_one(kw):
 
     first = run_coupled(M1, B1, TimeConfig(t_end=0.6, dt=0.1), c, rho0=rho0, progress=keep)
     assert "iqn.n_old" in kept["master"] or "aitken.omega" in kept["master"]
+    assert kept["master"]["master.x_last"].shape == rho0.shape  # the next step's start
     # the second half in fresh participants restored from the checkpoint
 
     def second_half(master_state):
