@@ -325,6 +325,7 @@ class MechanicsSolver:
         # --- compiled kernels (mechanics.ckernels), numpy otherwise ------------
         self._ck: ElementKernels | None = None
         self._psi_last: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._pass_bufs: list[tuple[np.ndarray, np.ndarray]] | None = None
         self.kernels = "numpy"
         if config.kernels != "numpy":
             try:
@@ -569,12 +570,24 @@ class MechanicsSolver:
         # psi and P of the same pass are kept: psi_quadrature at this u (the last
         # residual of a Newton run is at its solution, whose psi the coupling asks
         # for next) and the next residual at this u with another density
-        psi = np.empty((self.tmesh.n_elements, self.n_qp))
-        P = np.empty((self.tmesh.n_elements, self.n_qp, 4))
+        psi, P = self._pass_buffers(last)
         f, st = self._ck.internal_force(u, w, psi, P)
         self._ck_status(st)
         self._psi_last = (u.copy(), psi, P)
         return f
+
+    def _pass_buffers(self, last) -> tuple[np.ndarray, np.ndarray]:
+        """(psi, P) arrays for a residual pass: of two kept pairs, the one ``last`` does not hold.
+
+        Fresh arrays of this size (10 MB at paper FP) cost the kernel page faults and
+        zeroing at every residual (a fifth of its time); the pair the last pass filled
+        stays intact (its psi and P are still asked for).
+        """
+        bufs = self._pass_bufs
+        if bufs is None:
+            shape = (self.tmesh.n_elements, self.n_qp)
+            bufs = self._pass_bufs = [(np.empty(shape), np.empty((*shape, 4))) for _ in range(2)]
+        return bufs[1] if last is not None and last[1] is bufs[0][0] else bufs[0]
 
     def _force_and_free_tangent(self, u: np.ndarray, rho: np.ndarray):
         """Internal force (n_dofs,) and the tangent on the free dofs (csr)."""

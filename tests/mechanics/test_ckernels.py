@@ -170,3 +170,37 @@ def test_force_at_the_last_u_with_another_density_is_reweighted_exactly():
     assert st == 0
     np.testing.assert_allclose(f, fresh, rtol=0, atol=1e-13 * np.abs(fresh).max())
     np.testing.assert_allclose(f, n._force(u, rho2), rtol=0, atol=1e-11 * np.abs(fresh).max())
+
+
+@needs_c
+def test_kept_pass_buffers_leave_the_last_pass_intact():
+    """Residual passes write into two kept (psi, P) buffers, never into the last pass's.
+
+    A failed pass (an inadmissible displacement) or a pass at another u must not touch
+    the stress and psi kept for the last u: the re-weighted force and the psi there stay
+    those of a fresh pass, and the buffers are reused (no new arrays per residual).
+    """
+    from mechanics.newton import StepFailure
+
+    c, n = _pair("plane_stress")
+    rho = nonuniform_density(n)
+    u1 = smooth_displacement(n, amp=0.02, seed=4)
+    u2 = smooth_displacement(n, amp=0.03, seed=5)
+    bad = np.zeros(n.n_dofs)
+    bad[0::2] = -3.0 * n.basis.doflocs[0, 0::2]
+    c._force(u1, rho)
+    c._force(u2, rho)
+    c._force(u1, rho)
+    ids = {id(c._pass_bufs[0][0]), id(c._pass_bufs[1][0])}
+    with pytest.raises(StepFailure):
+        c._force(bad, rho)
+    assert np.array_equal(c._psi_last[0], u1)
+    rho2 = rho * (1.0 + 0.2 * np.cos(np.arange(rho.size)))
+    f = c._force(u1, rho2)  # re-weighted from the kept P of u1
+    np.testing.assert_allclose(f, n._force(u1, rho2), rtol=0, atol=1e-11 * np.abs(f).max())
+    np.testing.assert_allclose(
+        c.psi_quadrature(u1), n.psi_quadrature(u1), rtol=1e-9, atol=1e-14
+    )
+    c._force(u2, rho)
+    assert {id(c._pass_bufs[0][0]), id(c._pass_bufs[1][0])} == ids
+    assert c._psi_last[1] is not None and id(c._psi_last[1]) in ids
