@@ -304,6 +304,9 @@ class StepRecord:
     time_in
         participant name -> wall time in it during this step (s), retries
         included.
+    wall_time
+        Wall time of the whole step (s): every coupling iteration of both units and
+        the master's own work, retries included.
     retries
         Number of discarded attempts before this step was accepted.
     discards
@@ -327,6 +330,7 @@ class StepRecord:
     residual_norms: list[float]
     omegas: list[float]
     time_in: dict[str, float]
+    wall_time: float = 0.0
     retries: int = 0
     discards: list[str] = field(default_factory=list)
     reference_diff: dict[str, float] = field(default_factory=dict)
@@ -751,6 +755,7 @@ def run_coupled(
             retries = 0
             discards: list[str] = []
             timer = _Timer()
+            t_wall = _time.perf_counter()
             while True:
                 try:
                     rec = master.step(t, h, timer)
@@ -775,6 +780,7 @@ def run_coupled(
             rec.discards = discards
             rec.master_state = master.get_state()
             rec.time_in = dict(timer.acc)
+            rec.wall_time = _time.perf_counter() - t_wall
             if rec.status == "max_iterations":
                 msg = (
                     f"coupling did not converge in {coupling.max_iterations} iterations at "

@@ -75,6 +75,7 @@ COUPLING_COLUMNS = (
     "psi_measure",
     "time_mechanics_s",
     "time_biology_s",
+    "time_step_s",
     "factorizations",
     "time_factorization_s",
     "residual_norms",

@@ -653,6 +653,7 @@ class _Run:
                             "psi_measure": ms.get("psi", float("nan")),
                             "time_mechanics_s": rec.time_in.get(mech.name, 0.0),
                             "time_biology_s": rec.time_in.get(bio.name, 0.0),
+                            "time_step_s": rec.wall_time,
                             "factorizations": d_fact[0],
                             "time_factorization_s": d_fact[1],
                             "residual_norms": " ".join(f"{x:.6e}" for x in rec.residual_norms),
@@ -765,6 +766,7 @@ class _Run:
                             "retries": 0,
                             "time_mechanics_s": dt_mech,
                             "time_biology_s": 0.0,
+                            "time_step_s": dt_mech,
                             "factorizations": d_fact[0],
                             "time_factorization_s": d_fact[1],
                         }
@@ -1318,9 +1320,20 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
         it["max"] = max(it["max"], int(r["iterations"]))
         it["steps"] += 1
         cost = u.setdefault(
-            "cost", {"time_mechanics_s": 0.0, "factorizations": 0, "time_factorization_s": 0.0}
+            "cost",
+            {
+                "time_mechanics_s": 0.0,
+                "time_step_s": 0.0,
+                "factorizations": 0,
+                "time_factorization_s": 0.0,
+            },
         )
         cost["time_mechanics_s"] += _number(r.get("time_mechanics_s"))
+        ts = _number(r.get("time_step_s"))
+        if not np.isfinite(ts):  # a row of an older run (resumed): no whole-step time
+            cost["time_step_s"] = None
+        elif cost["time_step_s"] is not None:
+            cost["time_step_s"] += ts
         nf, tf = _number(r.get("factorizations")), _number(r.get("time_factorization_s"))
         if np.isfinite(nf) and np.isfinite(tf):
             cost["factorizations"] += int(round(nf))
@@ -1339,6 +1352,9 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
             cost["mechanics_per_step_in_factorizations"] = (
                 cost["time_mechanics_s"] / it["steps"] / one
             )
+            # the whole macro step (both units, the master, retries)
+            if cost["time_step_s"] is not None:
+                cost["step_in_factorizations"] = cost["time_step_s"] / it["steps"] / one
     return {"units": units}
 
 

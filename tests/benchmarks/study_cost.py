@@ -6,7 +6,8 @@ mechanics, factorizations and their wall time, all measured in that run) and
 
 - mechanics time per step and per coupling iteration,
 - factorizations per step and the mean time of one factorization *in the same run*,
-- the issue-8 cost ratio: mechanics time per step / one factorization,
+- the issue-8 cost ratio: mechanics time per step / one factorization, and the same
+  for the whole macro step (``time_step_s``: both units and the master),
 
 and, given runs at several mesh sizes, the fitted exponent of mechanics time per step
 against the number of DOF (displacement + density), per femur.
@@ -63,6 +64,8 @@ def run_cost(out: Path) -> list[dict]:
         n_fact = int(round(sum(nf))) if have else None
         t_fact = float(sum(tf)) if have else None
         one = t_fact / n_fact if have and n_fact else None
+        ts = [x.get("time_step_s") for x in r]
+        step_s = float(sum(ts)) if all(isinstance(v, int | float) for v in ts) else None
         res.append(
             {
                 "run": str(out),
@@ -77,6 +80,8 @@ def run_cost(out: Path) -> list[dict]:
                 "factorizations": n_fact,
                 "one_factorization_s": one,
                 "ratio": (mech / steps / one) if one else None,
+                "step_s": step_s,
+                "step_ratio": (step_s / steps / one) if one and step_s is not None else None,
                 "run_time_s": summary.get("run_time_s"),
             }
         )
@@ -107,6 +112,11 @@ def main(argv: list[str] | None = None) -> int:
                 line += (
                     f", one factorization {c['one_factorization_s']:.3f} s (same run); "
                     f"mechanics per step = {c['ratio']:.2f} factorizations"
+                )
+            if c["step_ratio"] is not None:
+                line += (
+                    f"; whole step (both units and the master) {c['step_s'] / c['steps']:.3f} s"
+                    f" = {c['step_ratio']:.2f} factorizations"
                 )
             if c["run_time_s"] is not None:
                 line += f"; run {c['run_time_s']:.0f} s"
