@@ -857,7 +857,12 @@ class MechanicsSolver:
             else np.frombuffer(acc.digest, dtype=np.uint8).copy()
         )
         if a is None:
-            return {"u": np.zeros(0), "rho": np.zeros(0), "counters": counters, "accepted": accepted}
+            return {
+                "u": np.zeros(0),
+                "rho": np.zeros(0),
+                "counters": counters,
+                "accepted": accepted,
+            }
         return {"u": a[0].copy(), "rho": a[1].copy(), "counters": counters, "accepted": accepted}
 
     def set_factor_anchor(self, anchor: dict[str, np.ndarray] | None) -> None:

@@ -198,9 +198,7 @@ def test_kept_pass_buffers_leave_the_last_pass_intact():
     rho2 = rho * (1.0 + 0.2 * np.cos(np.arange(rho.size)))
     f = c._force(u1, rho2)  # re-weighted from the kept P of u1
     np.testing.assert_allclose(f, n._force(u1, rho2), rtol=0, atol=1e-11 * np.abs(f).max())
-    np.testing.assert_allclose(
-        c.psi_quadrature(u1), n.psi_quadrature(u1), rtol=1e-9, atol=1e-14
-    )
+    np.testing.assert_allclose(c.psi_quadrature(u1), n.psi_quadrature(u1), rtol=1e-9, atol=1e-14)
     c._force(u2, rho)
     assert {id(c._pass_bufs[0][0]), id(c._pass_bufs[1][0])} == ids
     assert c._psi_last[1] is not None and id(c._psi_last[1]) in ids

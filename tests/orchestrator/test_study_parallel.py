@@ -112,7 +112,8 @@ def test_cost_columns_count_the_factorizations_of_each_step(sequential):
         # the whole step: at least the time in the two units
         steps = [x["time_step_s"] for x in r]
         assert all(
-            s_ >= x["time_mechanics_s"] + x["time_biology_s"] for s_, x in zip(steps, r, strict=True)
+            s_ >= x["time_mechanics_s"] + x["time_biology_s"]
+            for s_, x in zip(steps, r, strict=True)
         )
         assert cost["step_in_factorizations"] == pytest.approx(sum(steps) / len(r) / one)
 
