@@ -192,11 +192,12 @@ class MechanicsParticipant:
 
     def restore_state(self, state: Any) -> None:  # noqa: D102
         self.rho, self.u, self.psi = (np.array(a, dtype=float) for a in state[:3])
-        if len(state) == 6:
+        if len(state) in (5, 6):  # 5: a state of an older version, without the digest
             fu, fr = np.asarray(state[3]), np.asarray(state[4])
             if fu.size == 0:  # no factorization in that state: factorize at it (as the FMU)
                 fu, fr = self.u, self.rho
-            self.solver.set_factor_anchor({"u": fu, "rho": fr, "accepted": np.asarray(state[5])})
+            acc = np.asarray(state[5]) if len(state) == 6 else np.zeros(0)
+            self.solver.set_factor_anchor({"u": fu, "rho": fr, "accepted": acc})
 
     def terminate(self) -> None:  # noqa: D102
         pass
