@@ -6,8 +6,10 @@ mechanics, factorizations and their wall time, all measured in that run) and
 
 - mechanics time per step and per coupling iteration,
 - factorizations per step and the mean time of one factorization *in the same run*,
-- the issue-8 cost ratio: mechanics time per step / one factorization, and the same
-  for the whole macro step (``time_step_s``: both units and the master),
+- the issue-8 cost ratio: mechanics time per step / one factorization (the run's mean,
+  and the median over the steps of their mean factorization time, which the one-time
+  symbolic analysis and rare SuperLU fallbacks do not move), and the same for the whole
+  macro step (``time_step_s``: both units and the master),
 
 and, given runs at several mesh sizes, the fitted exponent of mechanics time per step
 against the number of DOF (displacement + density), per femur.
@@ -64,6 +66,12 @@ def run_cost(out: Path) -> list[dict]:
         n_fact = int(round(sum(nf))) if have else None
         t_fact = float(sum(tf)) if have else None
         one = t_fact / n_fact if have and n_fact else None
+        # a robust yardstick: the median over the steps that factorized of their mean
+        # factorization time (the run's mean includes the one-time symbolic analysis of
+        # the first factorization and the rare SuperLU fallbacks for tangents that are
+        # not positive definite, several times slower than a CHOLMOD factorization)
+        per_step = [t / n for t, n in zip(tf, nf, strict=True) if have and n]
+        median = float(np.median(per_step)) if per_step else None
         ts = [x.get("time_step_s") for x in r]
         step_s = float(sum(ts)) if all(isinstance(v, int | float) for v in ts) else None
         res.append(
@@ -80,6 +88,8 @@ def run_cost(out: Path) -> list[dict]:
                 "factorizations": n_fact,
                 "one_factorization_s": one,
                 "ratio": (mech / steps / one) if one else None,
+                "median_factorization_s": median,
+                "ratio_median": (mech / steps / median) if median else None,
                 "step_s": step_s,
                 "step_ratio": (step_s / steps / one) if one and step_s is not None else None,
                 "run_time_s": summary.get("run_time_s"),
@@ -112,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
                 line += (
                     f", one factorization {c['one_factorization_s']:.3f} s (same run); "
                     f"mechanics per step = {c['ratio']:.2f} factorizations"
+                )
+            if c["ratio_median"] is not None:
+                line += (
+                    f"; against the median step's factorization "
+                    f"({c['median_factorization_s']:.3f} s): {c['ratio_median']:.2f}"
                 )
             if c["step_ratio"] is not None:
                 line += (
