@@ -1338,7 +1338,10 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
         if np.isfinite(nf) and np.isfinite(tf):
             cost["factorizations"] += int(round(nf))
             cost["time_factorization_s"] += tf
+            if nf > 0:
+                u.setdefault("_per_step_factorization", []).append(tf / nf)
     for u in units.values():
+        per_step = u.pop("_per_step_factorization", [])
         it = u.get("iterations")
         if it and it["steps"]:
             it["mean"] = it["total"] / it["steps"]
@@ -1355,6 +1358,15 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
             # the whole macro step (both units, the master, retries)
             if cost["time_step_s"] is not None:
                 cost["step_in_factorizations"] = cost["time_step_s"] / it["steps"] / one
+            # a yardstick the one-time symbolic analysis (in the first factorization)
+            # and the rare slow SuperLU fallbacks do not move: the median over the
+            # steps that factorized of their mean factorization time
+            med = float(np.median(per_step)) if per_step else 0.0
+            if med > 0:
+                cost["median_factorization_s"] = med
+                cost["mechanics_per_step_in_median_factorizations"] = (
+                    cost["time_mechanics_s"] / it["steps"] / med
+                )
     return {"units": units}
 
 

@@ -116,6 +116,14 @@ def test_cost_columns_count_the_factorizations_of_each_step(sequential):
             for s_, x in zip(steps, r, strict=True)
         )
         assert cost["step_in_factorizations"] == pytest.approx(sum(steps) / len(r) / one)
+        # the robust yardstick: the median over the steps that factorized
+        import numpy as np
+
+        med = float(np.median([tt / k for tt, k in zip(t, n, strict=True) if k > 0]))
+        assert cost["median_factorization_s"] == pytest.approx(med)
+        assert cost["mechanics_per_step_in_median_factorizations"] == pytest.approx(
+            cost["time_mechanics_s"] / len(r) / med
+        )
 
 
 def _checkpoint_step(out: Path, unit: str) -> int:
