@@ -68,8 +68,8 @@ class Acceleration:
         """Start a new macro step."""
         self._k = 0
 
-    def end_step(self, converged: bool = True) -> None:
-        """End of a macro step (quasi-Newton keeps columns for reuse)."""
+    def end_step(self, converged: bool = True, reusable: bool = True) -> None:
+        """End of a macro step (quasi-Newton keeps its columns for reuse if ``reusable``)."""
 
     def get_state(self) -> dict[str, np.ndarray]:
         """What this acceleration carries from one macro step to the next.
@@ -209,8 +209,8 @@ class IQNILS(Acceleration):
         self._xt_prev = None
         self._best = None
 
-    def end_step(self, converged: bool = True) -> None:  # noqa: D102
-        if self.reuse > 0 and self._V:
+    def end_step(self, converged: bool = True, reusable: bool = True) -> None:  # noqa: D102
+        if self.reuse > 0 and self._V and reusable:
             self._old.insert(0, (self._V, self._W))
             del self._old[self.reuse :]
         self._V, self._W = [], []

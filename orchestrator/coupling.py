@@ -170,6 +170,12 @@ class CouplingConfig:
         relaxation of IQN-ILS. In (0, 2).
     reuse
         IQN-ILS: number of past steps whose columns are reused.
+    reuse_initial_step
+        IQN-ILS with ``reuse > 0``: whether the columns of the first step of a run
+        (from the initial condition; not the first step of a continued run) are
+        reused. The growth study starts from a uniform density that the biology
+        leaves at once (the density of many nodes collapses in the first steps):
+        the first step's secants describe states the next steps do not visit.
     filter_eps
         IQN-ILS QR filter threshold (relative, like preCICE's QR2 filter): a
         column whose part orthogonal to the newer ones is below ``filter_eps``
@@ -219,6 +225,7 @@ class CouplingConfig:
     acceleration: str = "iqn_ils"
     omega: float = 0.5
     reuse: int = 0
+    reuse_initial_step: bool = True
     filter_eps: float = 1e-1
     extrapolation: int = 0
     min_macro_step: float | None = None
@@ -263,6 +270,10 @@ class CouplingConfig:
             raise CouplingConfigError(f"coupling omega={self.omega!r} must be in (0, 2)")
         if int(self.reuse) != self.reuse or self.reuse < 0:
             raise CouplingConfigError(f"coupling reuse={self.reuse!r} must be an integer >= 0")
+        if not isinstance(self.reuse_initial_step, bool):
+            raise CouplingConfigError(
+                f"coupling reuse_initial_step={self.reuse_initial_step!r} must be true or false"
+            )
         if not (0.0 < self.filter_eps < 1.0):
             raise CouplingConfigError(f"coupling filter_eps={self.filter_eps!r} not in (0, 1)")
         if self.extrapolation not in (0, 1):
@@ -469,6 +480,8 @@ class _Master:
         #: the input of the last iteration of the previous step, if it converged: the
         #: first iterate of the next step (see :meth:`step`)
         self._x_last: np.ndarray | None = None
+        #: the next step is the first of the run (from the initial condition)
+        self._initial = True
         self._rlo, self._rhi = rlo, rhi
 
     def get_state(self) -> dict[str, np.ndarray]:
@@ -494,6 +507,7 @@ class _Master:
         self._h_prev = float(np.asarray(state.get("master.h_prev", 0.0)))
         xp = np.asarray(state.get("master.x_prev", np.zeros(0)), dtype=float)
         self._x_prev = xp.copy() if xp.size else None
+        self._initial = False  # a continued run
         xl = np.asarray(state.get("master.x_last", np.zeros(0)), dtype=float)
         if xl.size and not np.all(np.isfinite(xl)):
             raise CouplingConfigError("master state master.x_last is not finite")
@@ -632,7 +646,10 @@ class _Master:
                     x_out = x + gain * (x_out - x)
             x = self.acc.update(x, x_out)
             omegas.append(self.acc.omega)
-        self.acc.end_step(status == "converged")
+        self.acc.end_step(
+            status == "converged", reusable=cfg.reuse_initial_step or not self._initial
+        )
+        self._initial = False
         self._x_last = x.copy() if iterative and status == "converged" else None
         if not gs:
             self._x_prev = x_start

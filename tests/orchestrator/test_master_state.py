@@ -70,8 +70,9 @@ def savez_roundtrip(d):
         {"acceleration": "iqn_ils", "reuse": 3},
         {"acceleration": "aitken", "omega": 0.5},
         {"acceleration": "iqn_ils", "reuse": 2, "extrapolation": 1},
+        {"acceleration": "iqn_ils", "reuse": 3, "reuse_initial_step": False},
     ],
-    ids=["iqn_reuse3", "aitken", "iqn_reuse2_extrapolation"],
+    ids=["iqn_reuse3", "aitken", "iqn_reuse2_extrapolation", "iqn_reuse3_not_initial"],
 )
 def test_continued_run_repeats_the_uninterrupted_one(kw):
     c = cfg(**kw)
@@ -184,3 +185,29 @@ def test_reused_columns_that_make_the_residual_grow_are_dropped():
         xo = M2 @ x + b2
         x = acc.update(x, xo)
     np.testing.assert_allclose(x, np.linalg.solve(np.eye(n) - M2, b2), rtol=1e-9)
+
+
+def test_the_initial_steps_columns_are_not_reused_when_asked():
+    """reuse_initial_step=False: the first step of a run keeps no columns, the next ones do.
+
+    A continued run (given a master state) does not count its first step as initial.
+    """
+    from orchestrator.coupling import _Master, _Timer
+
+    def master(**kw):
+        M, B, rho0 = make()
+        psi0 = np.asarray(M.get_outputs()["psi"], dtype=float)
+        return _Master(M, B, cfg(acceleration="iqn_ils", reuse=3, **kw), rho0, psi0)
+
+    for flag, kept_after_first in ((True, True), (False, False)):
+        m = master(reuse_initial_step=flag)
+        m.step(0.0, 0.1, _Timer())
+        assert bool(m.acc._old) == kept_after_first, flag
+        m.step(0.1, 0.1, _Timer())
+        assert m.acc._old  # the second step's columns are kept either way
+    cont = master(reuse_initial_step=False)
+    cont.set_state({})  # a continued run
+    cont.step(0.0, 0.1, _Timer())
+    assert cont.acc._old
+    with pytest.raises(CouplingConfigError, match="reuse_initial_step"):
+        cfg(reuse_initial_step="no")
