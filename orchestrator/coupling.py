@@ -496,6 +496,7 @@ class _Master:
         d["master.h_prev"] = np.array(self._h_prev, dtype=float)
         d["master.x_prev"] = np.zeros(0) if self._x_prev is None else self._x_prev.copy()
         d["master.x_last"] = np.zeros(0) if self._x_last is None else self._x_last.copy()
+        d["master.initial"] = np.array(int(self._initial), dtype=np.int64)
         return d
 
     def set_state(self, state: Mapping[str, np.ndarray]) -> None:
@@ -507,7 +508,9 @@ class _Master:
         self._h_prev = float(np.asarray(state.get("master.h_prev", 0.0)))
         xp = np.asarray(state.get("master.x_prev", np.zeros(0)), dtype=float)
         self._x_prev = xp.copy() if xp.size else None
-        self._initial = False  # a continued run
+        # the next step is the run's first only if the state says so (a checkpoint
+        # taken before the first step); a state without the entry continues a run
+        self._initial = bool(int(np.asarray(state.get("master.initial", 0))))
         xl = np.asarray(state.get("master.x_last", np.zeros(0)), dtype=float)
         if xl.size and not np.all(np.isfinite(xl)):
             raise CouplingConfigError("master state master.x_last is not finite")

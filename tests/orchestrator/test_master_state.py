@@ -209,5 +209,13 @@ def test_the_initial_steps_columns_are_not_reused_when_asked():
     cont.set_state({})  # a continued run
     cont.step(0.0, 0.1, _Timer())
     assert cont.acc._old
+    # a state taken before the first step (the initial checkpoint) says so
+    fresh = master(reuse_initial_step=False)
+    before = savez_roundtrip(fresh.get_state())
+    assert int(before["master.initial"]) == 1
+    again = master(reuse_initial_step=False)
+    again.set_state(before)
+    again.step(0.0, 0.1, _Timer())
+    assert not again.acc._old
     with pytest.raises(CouplingConfigError, match="reuse_initial_step"):
         cfg(reuse_initial_step="no")
