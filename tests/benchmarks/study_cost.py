@@ -33,6 +33,7 @@ import numpy as np
 
 from orchestrator.results import read_csv
 from orchestrator.scenario import load_scenario
+from orchestrator.study import summarize
 
 
 def _dofs(sc, variant: str) -> int:
@@ -60,20 +61,12 @@ def run_cost(out: Path) -> list[dict]:
         steps = len(r)
         its = sum(int(x["iterations"]) for x in r)
         mech = sum(float(x["time_mechanics_s"]) for x in r)
-        nf = [x.get("factorizations") for x in r]
-        tf = [x.get("time_factorization_s") for x in r]
-        have = all(isinstance(v, int | float) for v in nf + tf)
-        n_fact = int(round(sum(nf))) if have else None
-        t_fact = float(sum(tf)) if have else None
-        one = t_fact / n_fact if have and n_fact else None
-        # a robust yardstick: the median over the steps that factorized of their mean
-        # factorization time (the run's mean includes the one-time symbolic analysis of
-        # the first factorization and the rare SuperLU fallbacks for tangents that are
-        # not positive definite, several times slower than a CHOLMOD factorization)
-        per_step = [t / n for t, n in zip(tf, nf, strict=True) if have and n]
-        median = float(np.median(per_step)) if per_step else None
-        ts = [x.get("time_step_s") for x in r]
-        step_s = float(sum(ts)) if all(isinstance(v, int | float) for v in ts) else None
+        # the run's own figures, as summary.json has them (mean and median factorization,
+        # whole-step time); recomputed from the rows, so older runs work too
+        cost = summarize([], r, "growth")["units"][variant].get("cost", {})
+        one = cost.get("mean_factorization_s")
+        median = cost.get("median_factorization_s")
+        step_s = cost.get("time_step_s")
         res.append(
             {
                 "run": str(out),
@@ -85,13 +78,13 @@ def run_cost(out: Path) -> list[dict]:
                 "mech_s": mech,
                 "mech_per_step": mech / steps,
                 "mech_per_iteration": mech / its,
-                "factorizations": n_fact,
+                "factorizations": cost.get("factorizations") if one else None,
                 "one_factorization_s": one,
-                "ratio": (mech / steps / one) if one else None,
+                "ratio": cost.get("mechanics_per_step_in_factorizations"),
                 "median_factorization_s": median,
-                "ratio_median": (mech / steps / median) if median else None,
+                "ratio_median": cost.get("mechanics_per_step_in_median_factorizations"),
                 "step_s": step_s,
-                "step_ratio": (step_s / steps / one) if one and step_s is not None else None,
+                "step_ratio": cost.get("step_in_factorizations"),
                 "run_time_s": summary.get("run_time_s"),
             }
         )
@@ -107,34 +100,33 @@ def main(argv: list[str] | None = None) -> int:
         rows = run_cost(out)
         all_rows += rows
         for c in rows:
-            line = (
+            parts = [
                 f"{c['run']}: {c['femur']} {c['size']}, {c['dofs']} DOF, {c['steps']} steps, "
                 f"{c['iterations'] / c['steps']:.2f} coupling it/step; mechanics "
                 f"{c['mech_s']:.1f} s = {c['mech_per_step']:.3f} s/step, "
                 f"{c['mech_per_iteration']:.3f} s/iteration"
-            )
+            ]
             if c["factorizations"] is not None:
-                line += (
-                    f"; {c['factorizations']} factorizations "
-                    f"({c['factorizations'] / c['steps']:.2f}/step)"
-                )
+                n = c["factorizations"]
+                parts.append(f"; {n} factorizations ({n / c['steps']:.2f}/step)")
             if c["ratio"] is not None:
-                line += (
+                parts.append(
                     f", one factorization {c['one_factorization_s']:.3f} s (same run); "
                     f"mechanics per step = {c['ratio']:.2f} factorizations"
                 )
             if c["ratio_median"] is not None:
-                line += (
+                parts.append(
                     f"; against the median step's factorization "
                     f"({c['median_factorization_s']:.3f} s): {c['ratio_median']:.2f}"
                 )
             if c["step_ratio"] is not None:
-                line += (
+                parts.append(
                     f"; whole step (both units and the master) {c['step_s'] / c['steps']:.3f} s"
                     f" = {c['step_ratio']:.2f} factorizations"
                 )
             if c["run_time_s"] is not None:
-                line += f"; run {c['run_time_s']:.0f} s"
+                parts.append(f"; run {c['run_time_s']:.0f} s")
+            line = "".join(parts)
             print(line)
     for femur in sorted({c["femur"] for c in all_rows}):
         pts = sorted({(c["dofs"], c["mech_per_step"]) for c in all_rows if c["femur"] == femur})
