@@ -32,9 +32,11 @@ references after all Real ones (unique across types).
 
 from __future__ import annotations
 
+import ctypes
 import datetime
 import functools
 import io
+import os
 import traceback
 import uuid
 from collections.abc import Callable, Mapping
@@ -109,6 +111,18 @@ class IntegerSpec:
     choices: str | None = None
 
 
+#: ``int (const fmi2ValueReference*, size_t, fmi2Real*, char* msg, size_t cap)``
+_FAST_GET = ctypes.CFUNCTYPE(
+    ctypes.c_int,
+    ctypes.c_void_p,
+    ctypes.c_size_t,
+    ctypes.c_void_p,
+    ctypes.c_void_p,
+    ctypes.c_size_t,
+)
+_FAST_SET = _FAST_GET
+
+
 def guarded(default: Callable[..., Any] | None = None):
     """Decorate a slave entry point so that no exception reaches pythonfmu's wrapper.
 
@@ -167,6 +181,76 @@ class VectorSlave(Fmi2Slave):
         guid_file = self.resources_dir / "model" / "guid.txt" if self.resources_dir else None
         if guid_file is not None and guid_file.is_file():
             self.guid = uuid.UUID(guid_file.read_text().strip())
+        #: True when the FMU's status shim serves fmi2GetReal/fmi2SetReal through
+        #: :meth:`_fast_get` / :meth:`_fast_set` (C arrays, no Python lists)
+        self.fast_exchange = self._register_fast_exchange()
+
+    # ------------------------------------------------------------------ fast exchange
+    def _register_fast_exchange(self) -> bool:
+        """Offer the status shim two ctypes callbacks for the Real get/set (see the shim).
+
+        Only inside an FMU built by this project (``binaries/<platform>/<id>.so`` next to
+        ``resources/`` exports ``bone_cosim_register_fast``) and only while that shim's
+        ``fmi2Instantiate`` runs; anywhere else (a slave constructed in process, another
+        wrapper) nothing happens and the wrapper's list path stays. The environment
+        variable ``BONE_COSIM_FAST_EXCHANGE=0`` at instantiation keeps the list path.
+        """
+        if self.resources_dir is None or os.environ.get("BONE_COSIM_FAST_EXCHANGE") == "0":
+            return False
+        bindir = self.resources_dir.parent / "binaries"
+        try:
+            libs = sorted(q for q in bindir.glob("*/*.so") if q.name != "pythonfmu-export.so")
+        except OSError:
+            return False
+        for lib_path in libs:
+            try:
+                lib = ctypes.CDLL(str(lib_path), mode=ctypes.RTLD_LOCAL)
+                register = lib.bone_cosim_register_fast
+            except (OSError, AttributeError):
+                continue
+            register.restype = ctypes.c_int
+            register.argtypes = [_FAST_GET, _FAST_SET]
+            self._fast_callbacks = (_FAST_GET(self._fast_get), _FAST_SET(self._fast_set))
+            if register(*self._fast_callbacks):
+                return True
+        self._fast_callbacks = None
+        return False
+
+    @staticmethod
+    def _fast_error(msg_ptr: int, cap: int, text: str) -> int:
+        data = text.encode("utf-8", "replace")[: max(cap - 1, 0)]
+        if cap > 0:
+            ctypes.memmove(msg_ptr, data + b"\0", len(data) + 1)
+        return 1
+
+    def _fast_get(self, vr_ptr, nvr, value_ptr, msg_ptr, cap) -> int:
+        """fmi2GetReal from the shim: the C arrays as numpy views; 0, or 1 with a message."""
+        out = None
+        try:
+            vrs = np.frombuffer((ctypes.c_uint32 * nvr).from_address(vr_ptr), dtype=np.uint32)
+            out = np.frombuffer((ctypes.c_double * nvr).from_address(value_ptr), dtype=float)
+            out[:] = self.get_real_array(self._checked_vrs(vrs, self.n_real, "Real"))
+            return 0
+        except FmuError as exc:
+            text = f"get_real: {exc}"
+        except Exception as exc:  # noqa: BLE001 - must not escape into C
+            text = f"get_real: {type(exc).__name__}: {exc}"
+        if out is not None:
+            out[:] = np.nan
+        return self._fast_error(msg_ptr, cap, text)
+
+    def _fast_set(self, vr_ptr, nvr, value_ptr, msg_ptr, cap) -> int:
+        """fmi2SetReal from the shim: the same checks as :meth:`set_real`; 0, or 1."""
+        try:
+            vrs = np.frombuffer((ctypes.c_uint32 * nvr).from_address(vr_ptr), dtype=np.uint32)
+            vals = np.frombuffer((ctypes.c_double * nvr).from_address(value_ptr), dtype=float)
+            self._set_real_checked(vrs, vals)
+            return 0
+        except FmuError as exc:
+            text = f"set_real: {exc}"
+        except Exception as exc:  # noqa: BLE001 - must not escape into C
+            text = f"set_real: {type(exc).__name__}: {exc}"
+        return self._fast_error(msg_ptr, cap, text)
 
     # ------------------------------------------------------------------ registration
     def add_real(self, name: str, *, size: int | None = None, **spec: Any) -> None:
@@ -290,12 +374,18 @@ class VectorSlave(Fmi2Slave):
     @guarded(default=_nan_list)
     def get_real(self, vrs) -> list[float]:
         """Values for ``vrs`` (list of value references), vectorized."""
-        idx = self._checked_vrs(vrs, self.n_real, "Real")
-        return self._values[idx].tolist()
+        return self.get_real_array(self._checked_vrs(vrs, self.n_real, "Real")).tolist()
+
+    def get_real_array(self, idx: np.ndarray) -> np.ndarray:
+        """Values at the checked value references ``idx`` (the hook subclasses extend)."""
+        return self._values[idx]
 
     @guarded()
     def set_real(self, vrs, values) -> None:
         """Check then store ``values`` at ``vrs``; nothing is stored if one is bad."""
+        self._set_real_checked(vrs, values)
+
+    def _set_real_checked(self, vrs, values) -> None:
         if self.mode == TERMINATED:
             raise FmuError("set_real after terminate")
         idx = self._checked_vrs(vrs, self.n_real, "Real")

@@ -46,6 +46,12 @@
 #define BONE_COSIM_LIBPYTHON_DEFAULT "libpython3.so"
 #endif
 
+/* Fast Real exchange (see bone_cosim_register_fast): 0 = done, else the message in msg. */
+typedef int FastGet(const fmi2ValueReference* vr, size_t nvr, fmi2Real* value, char* msg,
+    size_t cap);
+typedef int FastSet(const fmi2ValueReference* vr, size_t nvr, const fmi2Real* value, char* msg,
+    size_t cap);
+
 typedef struct {
     fmi2Component inner;
     fmi2CallbackFunctions host;
@@ -54,9 +60,13 @@ typedef struct {
     int host_logging;
     int dead;
     char name[256];
+    FastGet* fast_get;
+    FastSet* fast_set;
 } Shim;
 
 static void* g_lib = NULL;
+/* The instance whose wrapper fmi2Instantiate is running (its Python slave registers here). */
+static Shim* g_pending = NULL;
 static char g_error[1024] = "";
 static void (*g_wrapper_finalize)(void) = NULL;
 
@@ -208,8 +218,10 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     s->mine = s->host;
     s->mine.logger = shim_logger;
     s->mine.componentEnvironment = s;
+    g_pending = s;
     s->inner = p_fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation,
         &s->mine, visible, fmi2True);
+    g_pending = NULL;
     if (!s->inner) {
         free(s);
         return NULL;
@@ -251,18 +263,77 @@ fmi2Status fmi2ExitInitializationMode(fmi2Component c)
 }
 
 fmi2Status fmi2Terminate(fmi2Component c) { SHIM(c) return merge(s, p_fmi2Terminate(s->inner)); }
-fmi2Status fmi2Reset(fmi2Component c) { SHIM(c) return merge(s, p_fmi2Reset(s->inner)); }
+fmi2Status fmi2Reset(fmi2Component c)
+{
+    SHIM(c)
+    /* the wrapper makes a new Python slave: drop the callbacks of the old one (they die
+     * with it) and let the new one register its own */
+    s->fast_get = NULL;
+    s->fast_set = NULL;
+    g_pending = s;
+    fmi2Status r = p_fmi2Reset(s->inner);
+    g_pending = NULL;
+    return merge(s, r);
+}
+
+/*
+ * Fast Real exchange. pythonfmu's wrapper turns every fmi2GetReal/fmi2SetReal into Python
+ * lists (one object per value: about 1 ms for the 13k node values of a paper-size mesh,
+ * several times per coupling iteration). The project's slaves (fmus.base.VectorSlave)
+ * call this function from their constructor, that is while the wrapper's fmi2Instantiate
+ * runs, with two ctypes callbacks that take the C arrays as they are; the instance being
+ * instantiated then calls them for its Real get/set instead of the wrapper. The callbacks
+ * run the slave's own checks (the same messages); a failure comes back as a nonzero
+ * return with the message, logged here with fmi2Error, and nothing is stored. Returns 1
+ * if registered, 0 if no instantiation of this library is under way.
+ */
+int bone_cosim_register_fast(FastGet* get, FastSet* set)
+{
+    if (!g_pending || !get || !set) return 0;
+    g_pending->fast_get = get;
+    g_pending->fast_set = set;
+    return 1;
+}
+
+static fmi2Status fast_status(Shim* s, int rc, const char* msg)
+{
+    if (rc == 0) return fmi2OK;
+    host_log(s, fmi2Error, msg[0] ? msg : "fast Real exchange failed");
+    return fmi2Error;
+}
+
+fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+    fmi2Real value[])
+{
+    SHIM(c) if (nvr == 0) return fmi2OK;
+    if (!vr || !value) { host_log(s, fmi2Error, "fmi2GetReal: NULL array"); return fmi2Error; }
+    if (s->fast_get) {
+        char msg[2048] = "";
+        return fast_status(s, s->fast_get(vr, nvr, value, msg, sizeof msg), msg);
+    }
+    return merge(s, p_fmi2GetReal(s->inner, vr, nvr, value));
+}
+
+fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
+    const fmi2Real value[])
+{
+    SHIM(c) if (nvr == 0) return fmi2OK;
+    if (!vr || !value) { host_log(s, fmi2Error, "fmi2SetReal: NULL array"); return fmi2Error; }
+    if (s->fast_set) {
+        char msg[2048] = "";
+        return fast_status(s, s->fast_set(vr, nvr, value, msg, sizeof msg), msg);
+    }
+    return merge(s, p_fmi2SetReal(s->inner, vr, nvr, value));
+}
 
 #define GETSET(fn, T) \
     fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, T value[]) \
     { SHIM(c) if (nvr == 0) return fmi2OK; \
       if (!vr || !value) { host_log(s, fmi2Error, #fn ": NULL array"); return fmi2Error; } \
       return merge(s, p_##fn(s->inner, vr, nvr, value)); }
-GETSET(fmi2GetReal, fmi2Real)
 GETSET(fmi2GetInteger, fmi2Integer)
 GETSET(fmi2GetBoolean, fmi2Boolean)
 GETSET(fmi2GetString, fmi2String)
-GETSET(fmi2SetReal, const fmi2Real)
 GETSET(fmi2SetInteger, const fmi2Integer)
 GETSET(fmi2SetBoolean, const fmi2Boolean)
 GETSET(fmi2SetString, const fmi2String)

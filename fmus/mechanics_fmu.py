@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from fmus import config_bridge
-from fmus.base import FmuError, VectorSlave, guarded
+from fmus.base import FmuError, VectorSlave
 
 #: ``warm_start`` values (the Integer parameter of the FMU).
 WARM_START_STATE, WARM_START_LATEST = 0, 1
@@ -267,18 +267,15 @@ class Mechanics(VectorSlave):
             self._pending = None
             self._set_outputs(u, int(self.real("newton_iterations")), rho=rho)
 
-    @guarded(default=lambda self, vrs: [float("nan")] * len(vrs))
-    def get_real(self, vrs) -> list[float]:
-        """Values for ``vrs``; computes the pending post-processing first if asked for."""
+    def get_real_array(self, idx: np.ndarray) -> np.ndarray:
+        """Values at ``idx``; computes the pending post-processing first if asked for."""
         cache = getattr(self.solver, "factor_cache", None)
         if cache is not None:
             self.set_array("factorizations", float(cache.factorizations))
             self.set_array("factorization_time", float(cache.factor_seconds))
-        if self._pending is not None:
-            idx = np.asarray(vrs, dtype=np.int64)
-            if idx.size and np.any(self._lazy[idx[(idx >= 0) & (idx < self._lazy.size)]]):
-                self._flush_outputs()
-        return VectorSlave.get_real.__wrapped__(self, vrs)
+        if self._pending is not None and idx.size and np.any(self._lazy[idx]):
+            self._flush_outputs()
+        return super().get_real_array(idx)
 
     def on_exit_initialization(self) -> None:
         """Build the solver from the parameters and solve for the initial inputs."""
