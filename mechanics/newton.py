@@ -613,12 +613,11 @@ def _newton_run(
             res_hist.append(res)
             if not np.isfinite(res):
                 return u, False, res_hist, inc_hist, "non-finite residual"
-            inc_ok = (
+            if res <= tol and (
                 it == 0
-                or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * _norm(u[free])
                 or res <= cfg.atol
-            )
-            if res <= tol and inc_ok:
+                or inc_hist[-1] <= cfg.inc_atol + cfg.inc_rtol * _norm(u[free])
+            ):
                 if fast:
                     _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged in {it} iteration(s)"
@@ -626,8 +625,9 @@ def _newton_run(
                 if fast:
                     _bookkeep(cache, fresh, stale, it)
                 return u, True, res_hist, inc_hist, f"converged (forcing) in {it} iteration(s)"
-            floor = _ROUNDOFF * (_norm(u[free]) + length_scale * np.sqrt(free.size))
-            if it >= 2 and inc_hist[-1] <= floor:
+            if it >= 2 and inc_hist[-1] <= _ROUNDOFF * (
+                _norm(u[free]) + length_scale * np.sqrt(free.size)
+            ):
                 # The increment is at round-off: no further progress is possible (the
                 # residual floor of a finite-strain formulation is ~eps * mu * area).
                 if res <= 1e3 * tol + 1e-6 * res_hist[0]:
@@ -685,10 +685,11 @@ def _newton_run(
             if fast:
                 cache.clear()
             return u, False, res_hist, inc_hist, f"linear solve failed: {exc}"
-        if not np.all(np.isfinite(du)):
+        du_norm = _norm(du)  # not finite if an entry is not (or the squares overflow)
+        if not np.isfinite(du_norm):
             return u, False, res_hist, inc_hist, "non-finite increment (singular tangent?)"
         u[free] += du
-        inc_hist.append(_norm(du))
+        inc_hist.append(du_norm)
     return u, False, res_hist, inc_hist, f"no convergence in {cfg.max_iter} iterations"
 
 

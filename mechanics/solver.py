@@ -274,6 +274,12 @@ class MechanicsSolver:
         self._lam_bone = lam[self.bone_elements, None]
         self._mu_bone = mu[self.bone_elements, None]
         self._rho_ref_bone = rho_ref[self.bone_elements, None]
+        # one exponent and one reference density for all bone (every scenario so far):
+        # scalar arithmetic in the density weights (a square for n = 2) instead of an
+        # elementwise power with an array exponent (0.9 ms at paper FP)
+        nb, rb = self._n_bone, self._rho_ref_bone
+        self._n_scalar = float(nb.flat[0]) if nb.size and np.all(nb == nb.flat[0]) else None
+        self._rho_ref_scalar = float(rb.flat[0]) if rb.size and np.all(rb == rb.flat[0]) else None
 
         # --- coupling nodes, density interpolation, psi projection -----------
         self.coupling_nodes = np.unique(mesh.t[:, self.bone_elements]).astype(np.int64)
@@ -436,20 +442,41 @@ class MechanicsSolver:
         return F
 
     def _density_cache(self, rho: np.ndarray):
-        """(rho, w, dw/drho, per-group weights, w on all elements), recomputed when ``rho`` changes.
+        """(rho, w, dw/drho, group weights, w on all elements), recomputed when ``rho`` changes.
 
-        ``w = (rho/rho*)^n`` and ``dw/drho`` at bone quadrature points (Eb, Q); the
-        group weights are ``w`` on each material group's elements (None for a group
-        without bone). The cache is keyed on the values of ``rho`` (a copy is kept),
-        so a caller that modifies its array in place still gets fresh weights.
+        ``w = (rho/rho*)^n`` and ``dw/drho`` at bone quadrature points (Eb, Q). The
+        group weights (item 3, a list filled by :meth:`_group_weights` on first use: only
+        the NumPy residual path needs them) are ``w`` on each material group's elements
+        (None for a group without bone). The cache is keyed on the values of ``rho`` (a
+        copy is kept), so a caller that modifies its array in place still gets fresh
+        weights.
         """
         c = self._w_cache
         if c is not None and c[0].shape == rho.shape and np.array_equal(c[0], rho):
             return c
         rq = self.p1.to_quadrature(rho)
-        w = (rq / self._rho_ref_bone) ** self._n_bone
-        dw = self._n_bone * w / rq
-        gw = []
+        n, r0 = self._n_scalar, self._rho_ref_scalar
+        if n is not None and r0 is not None:
+            x = rq / r0
+            w = x * x if n == 2.0 else x**n
+            dw = (n * w) / rq
+        else:
+            w = (rq / self._rho_ref_bone) ** self._n_bone
+            dw = self._n_bone * w / rq
+        wfull = np.ones((self.tmesh.n_elements, self.n_qp))
+        wfull[self.bone_elements] = w
+        for a in (w, dw, wfull):
+            a.setflags(write=False)
+        self._w_cache = (np.array(rho, dtype=float, copy=True), w, dw, [], wfull)
+        return self._w_cache
+
+    def _group_weights(self, rho: np.ndarray) -> list:
+        """``w`` on each material group's elements (None: no bone), cached with the density."""
+        c = self._density_cache(rho)
+        gw = c[3]
+        if gw:
+            return gw
+        w = c[1]
         for pos, is_all in zip(self._group_bone, self._group_all, strict=True):
             if is_all and self.bone_elements.size == pos.size:
                 gw.append(w)
@@ -458,13 +485,9 @@ class MechanicsSolver:
             else:
                 g = np.ones((pos.size, self.n_qp))
                 g[pos >= 0] = w[pos[pos >= 0]]
+                g.setflags(write=False)
                 gw.append(g)
-        wfull = np.ones((self.tmesh.n_elements, self.n_qp))
-        wfull[self.bone_elements] = w
-        for a in (w, dw, wfull, *[g for g in gw if g is not None]):
-            a.setflags(write=False)
-        self._w_cache = (np.array(rho, dtype=float, copy=True), w, dw, gw, wfull)
-        return self._w_cache
+        return gw
 
     def _density_factor(self, rho: np.ndarray):
         """Density factor w = (rho/rho*)^n at bone quadrature points and dw/drho, (Eb, Q)."""
@@ -480,7 +503,7 @@ class MechanicsSolver:
     def _pk1(self, u: np.ndarray, rho: np.ndarray) -> np.ndarray:
         """Density-weighted P (2, 2, E, Q) without the tangent (the residual kernel)."""
         F = self._grad(u)
-        gw = self._density_cache(rho)[3] if self.bone_elements.size else [None] * len(self._groups)
+        gw = self._group_weights(rho) if self.bone_elements.size else [None] * len(self._groups)
         P = None
         bad = False
         for (law, el, lam, mu), is_all, w in zip(self._groups, self._group_all, gw, strict=True):
