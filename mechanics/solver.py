@@ -812,7 +812,9 @@ class MechanicsSolver:
             return f - s * f_ext, K
 
         def residual(u: np.ndarray, s: float) -> np.ndarray:
-            return self._force(u, rho) - s * f_ext
+            r = self._force(u, rho)  # a fresh array: subtract in place
+            r -= f_ext if s == 1.0 else s * f_ext
+            return r
 
         cache = self.factor_cache
         if cache is not None:
