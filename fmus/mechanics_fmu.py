@@ -357,7 +357,7 @@ class Mechanics(VectorSlave):
         had none there; with ``warm_start`` = 0 one is made at the state itself.
         """
         u = np.asarray(state["u"], dtype=float)
-        self.u = u.copy() if u.size else None
+        self.u = u if u.size else None  # the base class hands over fresh copies
         pending = np.asarray(state.get("pending.rho", np.zeros(0)), dtype=float)
         self._pending = None
         if self.mode not in ("step", "terminated"):

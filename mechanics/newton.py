@@ -487,7 +487,7 @@ class _Anderson:
             self.dF.append(f - self.f)
             if len(self.dF) > self.depth:
                 del self.dX[0], self.dF[0]
-        self.x, self.f = x.copy(), f
+        self.x, self.f = x, f  # x: a fresh gather of the iterate's free dofs (not a view)
         if not self.dF:
             return f
         D = np.array(self.dF)  # (m, n)

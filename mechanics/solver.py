@@ -362,6 +362,7 @@ class MechanicsSolver:
 
         # --- load boundary (lazily required) ----------------------------------
         self._load_shape: np.ndarray | None = None
+        self._f_ext_last: tuple[float, float, np.ndarray] | None = None
         self._load_error: str | None = None
         lb = config.load_boundary
         if lb not in tmesh.boundaries:
@@ -645,6 +646,9 @@ class MechanicsSolver:
         """Consistent nodal forces (n_dofs,) of a total force ``load`` (N) at ``angle_deg``."""
         if not (np.isfinite(load) and np.isfinite(angle_deg)):
             raise ValueError(f"load and angle must be finite, got {load!r}, {angle_deg!r}")
+        last = self._f_ext_last
+        if last is not None and last[0] == load and last[1] == angle_deg:
+            return last[2].copy()  # the same force as the last call (every coupling iteration)
         f = np.zeros(self.n_dofs)
         if load == 0.0:
             return f
@@ -653,6 +657,7 @@ class MechanicsSolver:
         a = np.deg2rad(angle_deg)
         f[0::2] = load * np.cos(a) * self._load_shape
         f[1::2] = load * np.sin(a) * self._load_shape
+        self._f_ext_last = (float(load), float(angle_deg), f.copy())
         return f
 
     def internal_force(self, u: np.ndarray, rho: np.ndarray | None = None) -> np.ndarray:
