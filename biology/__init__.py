@@ -4,7 +4,7 @@ d rho / dt = c [ (rho/rho*)^(n-m) psi_neo - psi* ], node by node; no files,
 no printing, no FMI. See :mod:`biology.integrators` for how the bounds enter.
 """
 
-from biology.integrators import BiologyStep, residual, residual_jacobian, step
+from biology.integrators import BiologyStep, residual, residual_jacobian, step, step_derivative
 from biology.params import (
     DEFAULT_C,
     INTEGRATORS,
@@ -35,6 +35,7 @@ __all__ = [
     "residual",
     "residual_jacobian",
     "step",
+    "step_derivative",
     "stimulus",
     "zone_averages",
 ]

@@ -117,6 +117,19 @@ def _scaled_g(
     return xq * (x - B) - K, xq * (1.0 + q * (x - B) / x)
 
 
+def _active(
+    b: np.ndarray, psi: np.ndarray, ht: float, p: BiologyParams
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``B``, ``K`` of :func:`_solve` and its active sets (the sign of ``G`` at the bounds)."""
+    q = p.m - p.n
+    B = b - ht * p.c * p.psi_ref
+    K = ht * p.c * psi
+    # sign of G at the bounds (scalar powers): the variational inequality's active sets
+    at_lower = (p.rho_min / p.rho_ref) ** q * (p.rho_min - B) >= K
+    at_upper = ((p.rho_max / p.rho_ref) ** q * (p.rho_max - B) <= K) & ~at_lower
+    return B, K, at_lower, at_upper
+
+
 def _solve(
     b: np.ndarray, x0: np.ndarray, psi: np.ndarray, ht: float, p: BiologyParams
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, bool]:
@@ -134,11 +147,7 @@ def _solve(
     Returns ``(x, at_lower, at_upper, iterations, converged)``.
     """
     q = p.m - p.n
-    B = b - ht * p.c * p.psi_ref
-    K = ht * p.c * psi
-    # sign of G at the bounds (scalar powers): the variational inequality's active sets
-    at_lower = (p.rho_min / p.rho_ref) ** q * (p.rho_min - B) >= K
-    at_upper = ((p.rho_max / p.rho_ref) ** q * (p.rho_max - B) <= K) & ~at_lower
+    B, K, at_lower, at_upper = _active(b, psi, ht, p)
     if q == 1.0:  # x^2 - B x - K rho* = 0, positive root without cancellation
         disc = np.sqrt(B * B + 4.0 * K * p.rho_ref)
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -261,6 +270,30 @@ def step(rho_k: object, psi: object, H: float, params: BiologyParams) -> Biology
         at_lower=lo,
         at_upper=hi,
     )
+
+
+def step_derivative(
+    rho_k: object, psi: object, H: float, rho: object, params: BiologyParams
+) -> np.ndarray:
+    """``d rho / d psi`` of :func:`step` from its result ``rho``, without solving again.
+
+    With one sub-step the derivative is a closed form at the result (the implicit
+    function theorem on the update, zero at active bounds; the active sets depend on
+    ``rho_k`` and ``psi`` only): the same values as ``step(...).drho_dpsi`` when ``rho``
+    is that step's density, for a fraction of its cost (no Newton iterations). With
+    more sub-steps the intermediate densities are needed: the step is repeated.
+    """
+    if params.substeps != 1:
+        return step(rho_k, psi, H, params).drho_dpsi
+    r, q, h = _check(rho_k, psi, H)
+    x = as_nodal("rho", rho, n=r.shape[0])
+    b, db_dpsi, db_drho = _base(r, q, h, params)
+    ht = h * _theta(params)
+    _, _, at_lower, at_upper = _active(b, q, ht, params)
+    _, g_rho, g_psi = _source_and_derivatives(x, q, params)
+    free = ~(at_lower | at_upper)
+    inv = np.where(free, 1.0 / (1.0 - ht * g_rho), 0.0)
+    return inv * (ht * g_psi + db_dpsi + db_drho * np.zeros_like(r))
 
 
 _FORMS = ("reduced", "natural")

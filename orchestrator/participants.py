@@ -694,12 +694,11 @@ class BiologyFMUParticipant(FMUParticipant):
 
         rho_k, psi, H = self._last
         try:
-            st = biology.step(rho_k, psi, H, self._params)
+            # the derivative at the FMU's result (no second solve of the update)
+            d = biology.step_derivative(rho_k, psi, H, self.get_outputs()["rho"], self._params)
         except ValueError:
             return None
-        if st.drho_dpsi is None:
-            return None
-        return {"drho_dpsi": np.asarray(st.drho_dpsi, dtype=float), "n": self._params.n}
+        return {"drho_dpsi": np.asarray(d, dtype=float), "n": self._params.n}
 
     def restore_state(self, state: Any) -> None:  # noqa: D102
         super().restore_state(state)

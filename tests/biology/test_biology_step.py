@@ -12,6 +12,7 @@ from biology import (
     residual,
     residual_jacobian,
     step,
+    step_derivative,
 )
 
 BE = BiologyParams()
@@ -272,6 +273,22 @@ def test_update_derivatives_match_finite_differences(params):
     # implicit function theorem on the residual gives the same derivative
     dr_drho, dr_dpsi = residual_jacobian(res.rho, rho_k, psi, H, params)
     np.testing.assert_allclose(res.drho_dpsi, -dr_dpsi / dr_drho, rtol=1e-10)
+
+
+@pytest.mark.parametrize("H", [0.05, 0.3, 50.0])
+@pytest.mark.parametrize("params", CASES, ids=CASE_IDS)
+def test_step_derivative_from_the_result_equals_the_step_s(params, H):
+    # nodes far from, near and at both bounds (unloaded ones fall to rho_min, the
+    # most loaded reach rho_max in the long step)
+    rho_k, psi = _fields()
+    psi = psi.copy()
+    psi[:5] = 0.0
+    psi[5:10] = 5.0
+    res = step(rho_k, psi, H, params)
+    d = step_derivative(rho_k, psi, H, res.rho, params)
+    assert np.array_equal(d, res.drho_dpsi)
+    if H == 50.0:
+        assert res.at_lower.any() and res.at_upper.any() and np.all(d[res.at_lower] == 0.0)
 
 
 # ---------------------------------------------------------------- bad input
