@@ -76,9 +76,11 @@ class _Accepted:
     def matches(self, u0, rho, f_ext, fixed) -> bool:
         if self.arrays is None:
             return _problem_digest(u0, rho, f_ext, fixed) == self._digest
-        return all(
-            np.array_equal(a, b) for a, b in zip(self.arrays, (u0, rho, f_ext, fixed), strict=True)
-        )
+        # the density first: it is what differs from one coupling iteration to the next
+        # (13k values against 2 x 177k for u and f at paper FP)
+        order = (1, 3, 2, 0)
+        new = (u0, rho, f_ext, fixed)
+        return all(np.array_equal(self.arrays[i], new[i]) for i in order)
 
 
 @dataclass(frozen=True, kw_only=True, eq=False)
