@@ -16,6 +16,8 @@ and the ratio (set + get) / doStep (target: below 5 %).
 from __future__ import annotations
 
 import argparse
+import ctypes
+import os
 import platform
 import statistics
 import tempfile
@@ -45,7 +47,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from fmpy import read_model_description
-    from fmpy.fmi2 import FMU2Slave
+    from fmpy.fmi2 import FMU2Slave, fmi2Real, fmi2ValueReference
 
     import biology
     from fmus.build import build_model_fmus
@@ -84,6 +86,15 @@ def main() -> None:
     rho_list = rho.tolist()
     t_set = median_time(lambda: s.setReal(rho_vr, rho_list), args.repeat)
     t_get = median_time(lambda: s.getReal(psi_vr), args.repeat)
+    # the same calls from numpy buffers, as the project's master makes them
+    # (orchestrator.participants: C arrays of the value references made once)
+    c_rho_vr = (fmi2ValueReference * n)(*rho_vr)
+    c_psi_vr = (fmi2ValueReference * n)(*psi_vr)
+    out = np.empty(n)
+    p_rho = rho.ctypes.data_as(ctypes.POINTER(fmi2Real))
+    p_out = out.ctypes.data_as(ctypes.POINTER(fmi2Real))
+    t_set_np = median_time(lambda: s.fmi2SetReal(s.component, c_rho_vr, n, p_rho), args.repeat)
+    t_get_np = median_time(lambda: s.fmi2GetReal(s.component, c_psi_vr, n, p_out), args.repeat)
     steps = []
     t, load = 0.0, 1000.0
     for _ in range(args.steps):
@@ -108,6 +119,14 @@ def main() -> None:
     )
     print(f"setReal  rho[1..N]: {1e3 * t_set:9.3f} ms  ({1e9 * t_set / n:.0f} ns/value)")
     print(f"getReal  psi[1..N]: {1e3 * t_get:9.3f} ms  ({1e9 * t_get / n:.0f} ns/value)")
+    fast = (
+        "off (BONE_COSIM_FAST_EXCHANGE=0)"
+        if os.environ.get("BONE_COSIM_FAST_EXCHANGE") == "0"
+        else "on"
+    )
+    print(f"from numpy buffers (the master's calls), shim fast exchange {fast}:")
+    print(f"fmi2SetReal rho[1..N]: {1e3 * t_set_np:9.3f} ms  ({1e9 * t_set_np / n:.0f} ns/value)")
+    print(f"fmi2GetReal psi[1..N]: {1e3 * t_get_np:9.3f} ms  ({1e9 * t_get_np / n:.0f} ns/value)")
     print(
         f"doStep (median of {args.steps}, {iters:.0f} Newton iterations in the last): "
         f"{1e3 * t_step:9.1f} ms"
