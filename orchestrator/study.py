@@ -1367,6 +1367,8 @@ def summarize(zone_rows: list[dict], coupling_rows: list[dict], study: str) -> d
                 cost["mechanics_per_step_in_median_factorizations"] = (
                     cost["time_mechanics_s"] / it["steps"] / med
                 )
+                if cost["time_step_s"] is not None:
+                    cost["step_in_median_factorizations"] = cost["time_step_s"] / it["steps"] / med
     return {"units": units}
 
 

@@ -85,6 +85,7 @@ def run_cost(out: Path) -> list[dict]:
                 "ratio_median": cost.get("mechanics_per_step_in_median_factorizations"),
                 "step_s": step_s,
                 "step_ratio": cost.get("step_in_factorizations"),
+                "step_ratio_median": cost.get("step_in_median_factorizations"),
                 "run_time_s": summary.get("run_time_s"),
             }
         )
@@ -124,12 +125,19 @@ def main(argv: list[str] | None = None) -> int:
                     f"; whole step (both units and the master) {c['step_s'] / c['steps']:.3f} s"
                     f" = {c['step_ratio']:.2f} factorizations"
                 )
+                if c["step_ratio_median"] is not None:
+                    parts.append(f" ({c['step_ratio_median']:.2f} against the median)")
             if c["run_time_s"] is not None:
                 parts.append(f"; run {c['run_time_s']:.0f} s")
             line = "".join(parts)
             print(line)
     for femur in sorted({c["femur"] for c in all_rows}):
-        pts = sorted({(c["dofs"], c["mech_per_step"]) for c in all_rows if c["femur"] == femur})
+        # one point per mesh size (the mean of repeated runs of that size)
+        by_dofs: dict[int, list[float]] = {}
+        for c in all_rows:
+            if c["femur"] == femur:
+                by_dofs.setdefault(c["dofs"], []).append(c["mech_per_step"])
+        pts = sorted((d, float(np.mean(v))) for d, v in by_dofs.items())
         if len(pts) >= 2:
             x, y = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
             k = np.polyfit(x, y, 1)[0]

@@ -124,6 +124,7 @@ def test_cost_columns_count_the_factorizations_of_each_step(sequential):
         assert cost["mechanics_per_step_in_median_factorizations"] == pytest.approx(
             cost["time_mechanics_s"] / len(r) / med
         )
+        assert cost["step_in_median_factorizations"] == pytest.approx(sum(steps) / len(r) / med)
 
 
 def _checkpoint_step(out: Path, unit: str) -> int:
