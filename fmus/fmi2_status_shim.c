@@ -14,7 +14,9 @@
  * max(wrapper status, worst logged status) capped at fmi2Error. After an fmi2Fatal the
  * instance is marked dead and never touched again (no use-after-free in the wrapper).
  * It also loads libpython with RTLD_GLOBAL when the host has no Python of its own
- * (BONE_COSIM_LIBPYTHON, else the path baked in at build time).
+ * (BONE_COSIM_LIBPYTHON, else the path baked in at build time), and it serves
+ * fmi2GetReal/fmi2SetReal through two callbacks the Python slave registers while it is
+ * instantiated, without the wrapper's Python lists (see bone_cosim_register_fast).
  *
  * Process exit: the wrapper keeps its interpreter guard in a namespace-scope
  * std::shared_ptr<PyState> and also resets it from an ELF destructor
@@ -65,8 +67,9 @@ typedef struct {
 } Shim;
 
 static void* g_lib = NULL;
-/* The instance whose wrapper fmi2Instantiate is running (its Python slave registers here). */
-static Shim* g_pending = NULL;
+/* The instance whose wrapper fmi2Instantiate (or fmi2Reset) is running in this thread:
+ * its Python slave, constructed by the wrapper in the same thread, registers here. */
+static _Thread_local Shim* g_pending = NULL;
 static char g_error[1024] = "";
 static void (*g_wrapper_finalize)(void) = NULL;
 
