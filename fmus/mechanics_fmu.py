@@ -241,7 +241,7 @@ class Mechanics(VectorSlave):
                 self.array("rho").copy(),
                 self.real("load"),
                 self.real("load_angle"),
-                u0=None if u0 is None else u0.copy(),
+                u0=u0,  # the solver copies its start (and never writes into u0)
             )
         except mechanics.errors.MechanicsError as exc:
             raise FmuError(str(exc)) from None
@@ -309,11 +309,13 @@ class Mechanics(VectorSlave):
             sol = self._solve()
         if not sol.newton.converged:
             return False, f"mechanics Newton failed: {sol.newton.message}"
-        self.u = np.array(sol.u, copy=True)
+        # the solution array is the solver's fresh result, and self.u is only ever
+        # replaced, never written into: no copies of it here
+        self.u = sol.u
         self._latest = self.u
         self.set_array("psi", self.solver.psi_nodal(self.u))
         self.set_array("newton_iterations", float(sol.newton.iterations))
-        self._pending = (self.u.copy(), self.array("rho").copy())
+        self._pending = (self.u, self.array("rho").copy())
         return True, ""
 
     def extra_state(self) -> dict:
