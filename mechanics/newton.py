@@ -182,9 +182,32 @@ class _CholmodPattern:
             raise RuntimeError("cvxopt reordered the tangent pattern")
         self.perm = amd.order(self.A)
         self.free: list = []  # recycled factor objects
+        #: the index arrays of the matrix this pattern was made from (``same_arrays``)
+        self._src: tuple[np.ndarray, np.ndarray] | None = (K.indptr, K.indices)
+        #: whether tangents of this pattern passed the symmetry test (None: not tested)
+        self.symmetric: bool | None = None
 
     def matches(self, K: sp.csc_matrix) -> bool:
-        return np.array_equal(K.indptr, self.indptr) and np.array_equal(K.indices, self.indices)
+        if self.same_arrays(K):
+            return True
+        if np.array_equal(K.indptr, self.indptr) and np.array_equal(K.indices, self.indices):
+            self._src = (K.indptr, K.indices)
+            return True
+        return False
+
+    def same_arrays(self, K: sp.spmatrix) -> bool:
+        """True if ``K``'s index arrays are the memory last found equal to this pattern.
+
+        The solver builds every tangent on the same (sorted) index arrays (scipy wraps
+        them in new views), so a new tangent of the mesh is recognized without
+        comparing 4 M indices or checking their order again. The arrays of that match
+        are referenced here, so their memory stays theirs; their owner never writes
+        into them.
+        """
+        src = self._src
+        return (
+            src is not None and _same_memory(K.indptr, src[0]) and _same_memory(K.indices, src[1])
+        )
 
     def factor(self, K: sp.csc_matrix) -> _CholmodFactor:
         """Numeric factorization of ``K``; ArithmeticError if not positive definite."""
@@ -201,6 +224,17 @@ class _CholmodPattern:
 
     def release(self, fac: _CholmodFactor) -> None:
         self.free.append(fac.F)
+
+
+def _same_memory(a: np.ndarray, b: np.ndarray) -> bool:
+    """``a`` and ``b`` view the same elements of the same buffer (same start, layout)."""
+    return (
+        a is b
+        or a.__array_interface__["data"][0] == b.__array_interface__["data"][0]
+        and a.shape == b.shape
+        and a.strides == b.strides
+        and a.dtype == b.dtype
+    )
 
 
 def _asymmetry(K: sp.csc_matrix) -> float:
@@ -273,6 +307,12 @@ class FactorCache:
         factorizes again at its initial guess when the solves since the current
         factorization made more than this many iterations beyond their first
         (:data:`EXCESS_REFRESH`). Off in exact-restore mode, as ``refresh``.
+    symmetric_per_pattern
+        Test the symmetry (two sparse products, about 11 ms at paper FP) only for the
+        first tangent of each sparsity pattern, and take the answer for the later
+        tangents built on the same index arrays. For an owner whose tangents are
+        symmetric or not by construction (:class:`~mechanics.solver.MechanicsSolver`:
+        hyperelastic laws under dead loads); False (default): every tangent is tested.
 
     Attributes
     ----------
@@ -309,6 +349,7 @@ class FactorCache:
         backend: str = "auto",
         refresh: int = 0,
         excess_refresh: int = 0,
+        symmetric_per_pattern: bool = False,
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -331,6 +372,7 @@ class FactorCache:
                 "pip install 'bone-cosim[fast]', or choose factorization = 'superlu'"
             )
         self.backend = backend
+        self.symmetric_per_pattern = bool(symmetric_per_pattern)
         self.rate = float(rate)
         self.anderson = int(anderson)
         self.max_chord = float(max_chord)
@@ -398,15 +440,26 @@ class FactorCache:
             if isinstance(fac, _CholmodFactor) and fac.pattern is self._pattern:
                 self._pattern.release(fac)
 
+    def _symmetric(self, K: sp.spmatrix) -> bool:
+        """The symmetry test of the CHOLMOD path (see ``symmetric_per_pattern``)."""
+        if self.symmetric_per_pattern and self._pattern is not None:
+            pat = self._pattern
+            if pat.same_arrays(K) and pat.symmetric is not None:
+                return pat.symmetric
+        return _asymmetry(K) <= 1e-8
+
     def _factorize(self, K: sp.spmatrix) -> _SuperLUFactor | _CholmodFactor:
-        if self.backend == "cholmod" and _asymmetry(K) <= 1e-8:
+        if self.backend == "cholmod" and self._symmetric(K):
             # symmetric: the CSC arrays of K^T (the CSR arrays of K, no conversion)
             Kc = K.T.tocsc() if K.format == "csr" else K.tocsc()
-            if not Kc.has_sorted_indices:
+            known = self._pattern is not None and self._pattern.same_arrays(Kc)
+            if not known and not Kc.has_sorted_indices:
                 Kc = Kc.sorted_indices()
-            if self._pattern is None or not self._pattern.matches(Kc):
+            if not known and (self._pattern is None or not self._pattern.matches(Kc)):
                 self._evict(0)  # factor objects of the old pattern are not recycled
                 self._pattern = _CholmodPattern(Kc)
+            if self._pattern.symmetric is None:
+                self._pattern.symmetric = True
             try:
                 return self._pattern.factor(Kc)
             except ArithmeticError:

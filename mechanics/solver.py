@@ -186,7 +186,11 @@ class MechanicsSolver:
             None
             if linear_solver == "plain"
             else FactorCache(
-                cold_chord=linear_solver == "reuse", backend=config.newton.factorization
+                cold_chord=linear_solver == "reuse",
+                backend=config.newton.factorization,
+                # the tangent's symmetry follows from the material laws and the dead
+                # loads, fixed for this solver: tested on the mesh's first tangent
+                symmetric_per_pattern=True,
             )
         )
         #: the last solve accepted on the fast path (see :class:`_Accepted`)

@@ -113,6 +113,42 @@ def test_cholmod_falls_back_to_superlu(kind):
     assert isinstance(cache.lu, newton._CholmodFactor) and cache.fallbacks == 1
 
 
+@needs_cholmod
+def test_symmetry_tested_once_per_pattern_only_when_asked(monkeypatch):
+    calls = []
+    real = newton._asymmetry
+    monkeypatch.setattr(newton, "_asymmetry", lambda K: calls.append(1) or real(K))
+    K0 = _spd()
+    ind, ptr = K0.indices, K0.indptr  # a solver builds every tangent on the same arrays
+
+    def tangent(scale: float) -> sp.csr_matrix:
+        return sp.csr_matrix((K0.data * scale, ind, ptr), shape=K0.shape)
+
+    b = np.ones(K0.shape[0])
+    for per_pattern, expected in ((False, 3), (True, 1)):
+        calls.clear()
+        cache = FactorCache(backend="cholmod", symmetric_per_pattern=per_pattern)
+        for scale in (1.0, 2.0, 3.0):
+            K = tangent(scale)
+            cache.factor(K)
+            assert isinstance(cache.lu, newton._CholmodFactor)
+            np.testing.assert_allclose(K @ cache.solve(b), b, rtol=1e-10)
+        assert len(calls) == expected
+    # the same values on other index arrays (equal, not the same objects): tested again,
+    # and then those arrays are the pattern's (no test the next time)
+    calls.clear()
+    K = sp.csr_matrix((K0.data.copy(), ind.copy(), ptr.copy()), shape=K0.shape)
+    cache.factor(K)
+    cache.factor(sp.csr_matrix((K0.data * 4.0, K.indices, K.indptr), shape=K0.shape))
+    assert len(calls) == 1
+    # a not positive definite tangent of the pattern still goes to SuperLU
+    bad = K0.data.copy()
+    bad[ptr[0]] = -10.0  # K[0, 0] (the first stored entry of row 0 is the diagonal)
+    assert K0.indices[ptr[0]] == 0
+    cache.factor(sp.csr_matrix((bad, ind, ptr), shape=K0.shape))
+    assert isinstance(cache.lu, newton._SuperLUFactor)
+
+
 def test_auto_without_cvxopt_is_superlu_and_cholmod_without_it_is_an_error(monkeypatch):
     monkeypatch.setattr(newton, "cholmod_available", lambda: False)
     assert FactorCache(backend="auto").backend == "superlu"
