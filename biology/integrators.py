@@ -206,6 +206,23 @@ def _check(rho_k: object, psi: object, H: object) -> tuple[np.ndarray, np.ndarra
     return r, q, check_step_size(H)
 
 
+def _implicit_factor(
+    x: np.ndarray,
+    psi: np.ndarray,
+    ht: float,
+    at_lower: np.ndarray,
+    at_upper: np.ndarray,
+    p: BiologyParams,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Implicit-function factor of a sub-step and ``dGamma/dpsi``, both at its result ``x``.
+
+    The factor is ``1 / (1 - ht dGamma/drho)`` on free nodes and 0 at active bounds.
+    """
+    _, g_rho, g_psi = _source_and_derivatives(x, psi, p)
+    free = ~(at_lower | at_upper)
+    return np.where(free, 1.0 / (1.0 - ht * g_rho), 0.0), g_psi
+
+
 def _advance(
     rho_k: np.ndarray, psi: np.ndarray, h: float, count: int, p: BiologyParams
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, bool]:
@@ -223,9 +240,7 @@ def _advance(
         x, at_lower, at_upper, its, ok = _solve(b, rho, psi, ht, p)
         iterations += its
         converged = converged and ok
-        _, g_rho, g_psi = _source_and_derivatives(x, psi, p)
-        free = ~(at_lower | at_upper)
-        inv = np.where(free, 1.0 / (1.0 - ht * g_rho), 0.0)
+        inv, g_psi = _implicit_factor(x, psi, ht, at_lower, at_upper, p)
         d_psi = inv * (ht * g_psi + db_dpsi + db_drho * d_psi)
         d_rk = inv * db_drho * d_rk
         rho = x
@@ -290,9 +305,8 @@ def step_derivative(
     b, db_dpsi, db_drho = _base(r, q, h, params)
     ht = h * _theta(params)
     _, _, at_lower, at_upper = _active(b, q, ht, params)
-    _, g_rho, g_psi = _source_and_derivatives(x, q, params)
-    free = ~(at_lower | at_upper)
-    inv = np.where(free, 1.0 / (1.0 - ht * g_rho), 0.0)
+    inv, g_psi = _implicit_factor(x, q, ht, at_lower, at_upper, params)
+    # the chained form of _advance with no earlier sub-step (d_psi = 0), term for term
     return inv * (ht * g_psi + db_dpsi + db_drho * np.zeros_like(r))
 
 

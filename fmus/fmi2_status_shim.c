@@ -305,29 +305,18 @@ static fmi2Status fast_status(Shim* s, int rc, const char* msg)
     return fmi2Error;
 }
 
-fmi2Status fmi2GetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-    fmi2Real value[])
-{
-    SHIM(c) if (nvr == 0) return fmi2OK;
-    if (!vr || !value) { host_log(s, fmi2Error, "fmi2GetReal: NULL array"); return fmi2Error; }
-    if (s->fast_get) {
-        char msg[2048] = "";
-        return fast_status(s, s->fast_get(vr, nvr, value, msg, sizeof msg), msg);
-    }
-    return merge(s, p_fmi2GetReal(s->inner, vr, nvr, value));
-}
-
-fmi2Status fmi2SetReal(fmi2Component c, const fmi2ValueReference vr[], size_t nvr,
-    const fmi2Real value[])
-{
-    SHIM(c) if (nvr == 0) return fmi2OK;
-    if (!vr || !value) { host_log(s, fmi2Error, "fmi2SetReal: NULL array"); return fmi2Error; }
-    if (s->fast_set) {
-        char msg[2048] = "";
-        return fast_status(s, s->fast_set(vr, nvr, value, msg, sizeof msg), msg);
-    }
-    return merge(s, p_fmi2SetReal(s->inner, vr, nvr, value));
-}
+/* fmi2GetReal / fmi2SetReal: through the registered callback if there is one. */
+#define GETSET_REAL(fn, T, fast) \
+    fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, T value[]) \
+    { SHIM(c) if (nvr == 0) return fmi2OK; \
+      if (!vr || !value) { host_log(s, fmi2Error, #fn ": NULL array"); return fmi2Error; } \
+      if (s->fast) { \
+          char msg[2048] = ""; \
+          return fast_status(s, s->fast(vr, nvr, value, msg, sizeof msg), msg); \
+      } \
+      return merge(s, p_##fn(s->inner, vr, nvr, value)); }
+GETSET_REAL(fmi2GetReal, fmi2Real, fast_get)
+GETSET_REAL(fmi2SetReal, const fmi2Real, fast_set)
 
 #define GETSET(fn, T) \
     fmi2Status fn(fmi2Component c, const fmi2ValueReference vr[], size_t nvr, T value[]) \

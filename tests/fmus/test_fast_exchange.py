@@ -33,12 +33,14 @@ def _pair(open_fmu, monkeypatch, name: str):
     return fast, lists
 
 
-def test_slaves_in_fmus_register_the_fast_exchange(open_fmu, monkeypatch):
+def test_slaves_in_fmus_register_the_fast_exchange(open_fmu, monkeypatch, tmp_path):
+    from toy_slave import Toy
+
     fast, lists = _pair(open_fmu, monkeypatch, "Biology")
     assert [s.fast_exchange for s in _slaves("fast")] == [True]
     assert [s.fast_exchange for s in _slaves("lists")] == [False]
     # a slave constructed outside an FMU has no shim to register with
-    assert all(not s.fast_exchange for s in gc.get_objects() if type(s).__name__ == "Toy")
+    assert Toy(instance_name="t", resources=str(tmp_path)).fast_exchange is False
 
 
 @pytest.mark.parametrize("name", ["Mechanics", "Biology"])
