@@ -223,6 +223,15 @@ class FactorCache:
     growth
         With acceleration, a first chord step that increases the residual by less
         than this factor is left to Anderson's second step instead of refactorizing.
+    restart_growth
+        A chord run that refactorizes because its residual grew does so at the
+        current iterate when the residual is less than this factor above the best
+        iterate's, else at the best iterate (1: always at the best iterate). A chord
+        step from a tangent made at or near the best iterate is about the Newton step
+        from there: refactorizing at the best iterate would repeat it (a load jump,
+        where nearly void elements make the linear prediction overshoot, then the
+        next Newton step converges). Example 2, paper size, through the FMUs: 49 ->
+        36 factorizations (HF) and 64 -> 56 (FP) over the 140 steps.
     backend
         ``"auto"``, ``"cholmod"`` or ``"superlu"`` (above).
     refresh
@@ -284,6 +293,7 @@ class FactorCache:
         cold_chord: bool = True,
         max_chord: float = 10.0,
         growth: float = 10.0,
+        restart_growth: float = 100.0,
         backend: str = "auto",
         refresh: int = 0,
         excess_refresh: int = 0,
@@ -300,6 +310,8 @@ class FactorCache:
                 f"FactorCache refresh={refresh!r} and excess_refresh={excess_refresh!r} "
                 "must be >= 0"
             )
+        if not restart_growth >= 1.0:
+            raise ValueError(f"FactorCache restart_growth={restart_growth!r} must be >= 1")
         if backend not in FACTORIZATIONS:
             raise ValueError(f"FactorCache backend={backend!r} is not one of {FACTORIZATIONS}")
         if backend == "auto":
@@ -315,6 +327,7 @@ class FactorCache:
         self.anderson = int(anderson)
         self.max_chord = float(max_chord)
         self.growth = float(growth)
+        self.restart_growth = float(restart_growth)
         self.cold_chord = bool(cold_chord)
         self.pivot_threshold = float(pivot_threshold)
         self.keep = int(keep)

@@ -295,8 +295,15 @@ def _newton_run(
                     and _slow(res_hist, r, cache, max(tol, inexact * cfg.forcing * res_hist[0]))
                 ):
                     # slow chord contraction: new tangent at the best iterate so far
-                    # (unless the last step was already a Newton step from it)
-                    if res > best_res and not newton_step:
+                    # (unless the last step was already a Newton step from it, or it
+                    # raised the residual less than ``restart_growth`` times: a chord
+                    # step from an older tangent is then about the Newton step from the
+                    # best iterate, and refactorizing there would repeat it)
+                    if (
+                        res > best_res
+                        and not newton_step
+                        and not (r is not None and res < cache.restart_growth * best_res)
+                    ):
                         u = best_u.copy()
                     r, K = evaluate(u, s)
                     rf = r[free]

@@ -116,7 +116,9 @@ def test_libcosim_connected_node_by_node_from_the_start(built, open_fmu):
     rho = np.array(obs.last_real_values(bi, rho_b))
     assert np.isfinite(psi).all() and np.isfinite(rho).all()
     psi_ref, rho_ref = _fmpy_jacobi(open_fmu, steps)
-    # the same loose Jacobi; only the Newton starts and factorizations may differ
-    np.testing.assert_allclose(psi, psi_ref, rtol=1e-8, atol=1e-10 * psi_ref.max())
-    np.testing.assert_allclose(rho, rho_ref, rtol=1e-10, atol=0)
+    # the same loose Jacobi; only the Newton starts and factorizations may differ, so the
+    # two agree to a few times the mechanics' Newton tolerance (rtol 1e-8): psi directly,
+    # rho through four biology steps fed by that psi (seen: 4.1e-9 and 5.8e-9)
+    np.testing.assert_allclose(psi, psi_ref, rtol=3e-8, atol=1e-10 * psi_ref.max())
+    np.testing.assert_allclose(rho, rho_ref, rtol=3e-8, atol=0)
     assert np.abs(rho - rho[0]).max() > 0  # the density moved

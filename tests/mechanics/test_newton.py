@@ -94,7 +94,10 @@ def test_a_cycling_chord_run_is_given_up_for_full_newton_at_once():
     both raise the residual, so the chord run goes back to its best iterate, u0, where it
     already factorized: it would repeat itself until max_iter (a paper-size coupling step
     once spent 25 iterations and 16 factorizations so). The run stops at the repeat, one
-    factorization made (newton_solve then goes on with full Newton from the start)."""
+    factorization made (newton_solve then goes on with full Newton from the start).
+    With ``restart_growth = 1`` (every growing residual sends the run back to its best
+    iterate); with the default the accelerated step (2.4 times the residual) is kept and
+    the run converges from there."""
     import scipy.sparse as sp
 
     from mechanics import newton
@@ -106,7 +109,7 @@ def test_a_cycling_chord_run_is_given_up_for_full_newton_at_once():
     def residual(u, s):
         return np.sin(u) + 0.05 * u
 
-    cache = FactorCache(backend="superlu")
+    cache = FactorCache(backend="superlu", restart_growth=1.0)
     free = np.array([0])
     cfg = NewtonConfig(max_substeps=0)
     u, ok, res, _, msg = newton._newton_run(
@@ -114,3 +117,90 @@ def test_a_cycling_chord_run_is_given_up_for_full_newton_at_once():
     )
     assert not ok and msg == "chord iterations cycle"
     assert cache.factorizations == 1 and len(res) <= 4
+    cache = FactorCache(backend="superlu")
+    u, ok, res, _, msg = newton._newton_run(
+        evaluate, np.array([1.6]), 1.0, free, 1.0, cfg, 1.0, cache, residual
+    )
+    assert ok and abs(residual(u, 1.0)[0]) < 1e-8, msg
+    assert cache.factorizations <= 3
+
+
+def _stiff_spring_run(a, restart_growth, monkeypatch, **cfg):
+    """r(u) = u + a u^3 - 1 (a spring that stiffens) from u0 = 0, with the factorization
+    kept at u0 (the tangent of the last solve, as at a load jump: the chord step is the
+    linear prediction). Returns the residuals of the chord run and where the whole solve
+    (the chord run, and full Newton if it gave up) factorized."""
+    import scipy.sparse as sp
+
+    from mechanics import newton
+    from mechanics.newton import FactorCache
+
+    def evaluate(u, s):
+        return u + a * u**3 - 1.0, sp.csr_matrix(np.diag(1.0 + 3.0 * a * u**2))
+
+    def residual(u, s):
+        return u + a * u**3 - 1.0
+
+    cache = FactorCache(backend="superlu", restart_growth=restart_growth)
+    cache.factor(evaluate(np.zeros(1), 1.0)[1], np.zeros(1))
+    at = []
+    factor = cache.factor
+
+    def record(K, u):
+        at.append(float(u[0]))
+        return factor(K, u)
+
+    monkeypatch.setattr(cache, "factor", record)
+    config = NewtonConfig(rtol=1e-12, atol=0.0, inc_rtol=1e-12, max_substeps=0, **cfg)
+    first = newton._newton_run(
+        evaluate, np.zeros(1), 1.0, np.array([0]), 1.0, config, 1.0, cache, residual
+    )
+    del at[:]
+    cache.clear()
+    cache.factor(evaluate(np.zeros(1), 1.0)[1], np.zeros(1))
+    del at[:]
+    u, result = newton.newton_solve(
+        evaluate,
+        np.zeros(1),
+        np.array([0]),
+        np.zeros(0, dtype=int),
+        np.zeros(0),
+        1.0,
+        config,
+        cache=cache,
+        residual=residual,
+    )
+    assert result.converged, result.message
+    assert abs(u[0] + a * u[0] ** 3 - 1.0) < 1e-11
+    return first[2], at
+
+
+def test_a_chord_step_that_raised_the_residual_moderately_is_refactorized_where_it_landed(
+    monkeypatch,
+):
+    """a = 30: the chord step lands at u = 1 with 30 times the residual. Going back to the
+    best iterate, u0, and factorizing there (``restart_growth = 1``, the rule for every
+    growth before) repeats the same step, since the tangent there is the kept one; here
+    the chord run then cycles and the solve starts again as full Newton. The default
+    (100) factorizes at u = 1: the same root with fewer factorizations."""
+    res_back, at_back = _stiff_spring_run(30.0, 1.0, monkeypatch)
+    with monkeypatch.context() as m:
+        res_here, at_here = _stiff_spring_run(30.0, 100.0, m)
+    assert res_back[1] == pytest.approx(30.0) and res_here[1] == pytest.approx(30.0)
+    assert at_back[0] == 0.0 and at_here[0] == pytest.approx(1.0)
+    assert len(at_here) < len(at_back), (at_here, at_back)
+
+
+def test_a_wild_chord_step_still_goes_back_to_the_best_iterate(monkeypatch):
+    """a = 3000: the chord step raises the residual 3000 times, more than the default
+    ``restart_growth`` (100): the run goes back to u0 and factorizes there."""
+    res, at = _stiff_spring_run(3000.0, 100.0, monkeypatch, max_iter=60)
+    assert res[1] == pytest.approx(3000.0)
+    assert at[0] == 0.0
+
+
+def test_restart_growth_must_be_at_least_one():
+    from mechanics.newton import FactorCache
+
+    with pytest.raises(ValueError, match="restart_growth"):
+        FactorCache(restart_growth=0.5)

@@ -53,10 +53,13 @@ def fmu_run(paths, cfg, time, load_fn=load, warm_start="latest"):
 
 
 def test_iterative_run_through_fmus_equals_in_process(model):
+    from mechanics.solver import MechanicsSolver
+
     solver, paths = model
     cfg = tight(1e-10, acceleration="iqn_ils")
     rf = fmu_run(paths, cfg, TIME, warm_start="state")  # exact repeats of restored steps
-    ri = run(solver, cfg, warm_start="state")  # what an FMU rolled back by state does
+    # what an FMU rolled back by state does, from a fresh solver as the fresh FMU instance
+    ri = run(MechanicsSolver(solver.tmesh, solver.config), cfg, warm_start="state")
     # every step rolled the FMUs back by FMU state several times
     assert min(s.iterations for s in rf.steps[1:]) >= 3
     assert rf.iterations.tolist() == ri.iterations.tolist()
@@ -157,10 +160,14 @@ def test_loose_step_control_through_fmus_rolls_back_past_several_saves(model):
     through the FMUs failed with fmi2SetFMUstate error). Equal to the in-process run."""
     from orchestrator.coupling import CouplingConfig
 
+    from mechanics.solver import MechanicsSolver
+
     solver, paths = model
     cfg = CouplingConfig(mode="loose", step_control="doubling", error_tol=1e-4)
     rf = fmu_run(paths, cfg, TIME, warm_start="state")
-    ri = run(solver, cfg, warm_start="state")
+    # a fresh solver, as the fresh FMU instance: the module's solver keeps the
+    # factorizations of the tests before, and the same arithmetic needs the same start
+    ri = run(MechanicsSolver(solver.tmesh, solver.config), cfg, warm_start="state")
     assert sum(s.retries for s in rf.steps) >= 1  # the control rejected a step
     assert [s.retries for s in rf.steps] == [s.retries for s in ri.steps]
     assert [s.H for s in rf.steps] == pytest.approx([s.H for s in ri.steps], rel=1e-9)
