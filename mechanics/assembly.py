@@ -520,13 +520,16 @@ class ElasticityAssembly:
             return c
         rq = self.p1.to_quadrature(rho)
         n, r0 = self._n_scalar, self._rho_ref_scalar
-        if n is not None and r0 is not None:
-            x = rq / r0
-            w = x * x if n == 2.0 else x**n
-            dw = (n * w) / rq
-        else:
-            w = (rq / self._rho_ref_bone) ** self._n_bone
-            dw = self._n_bone * w / rq
+        # an absurd density (e.g. 1e300) overflows to inf here: the residual then reports
+        # a non-finite stress, the error the caller sees, without numpy's warning
+        with np.errstate(over="ignore", invalid="ignore"):
+            if n is not None and r0 is not None:
+                x = rq / r0
+                w = x * x if n == 2.0 else x**n
+                dw = (n * w) / rq
+            else:
+                w = (rq / self._rho_ref_bone) ** self._n_bone
+                dw = self._n_bone * w / rq
         wfull = np.ones((self.tmesh.n_elements, self.n_qp))
         wfull[self.bone_elements] = w
         for a in (w, dw, wfull):

@@ -122,6 +122,9 @@ class Host:
         )
         self.fmu.instantiate(loggingOn=False)
         self.mode = "instantiated"
+        #: the last exitInitializationMode was refused (a bad parameter, an initial
+        #: equilibrium that cannot be solved); the FMU stays in initialization mode
+        self.init_failed = False
         self.time = 0.0
         self.states: list[dict] = []
         self.all_real = list(range(spec.n_real))
@@ -138,6 +141,16 @@ class Host:
 
     def reals(self) -> np.ndarray:
         status, v = self.call("getReal", self.all_real)
+        if status != OK and self.mode == "initialization" and self.init_failed:
+            # the initial equilibrium failed for these inputs: the outputs, which need
+            # it, are refused (ERROR, the reason logged); the rest stays readable
+            mask = self._outputs_mask()
+            rest = [vr for vr, m in zip(self.keep, mask, strict=True) if not m]
+            s2, w = self.call("getReal", rest)
+            assert s2 == OK
+            out = np.full(len(self.keep), np.nan)
+            out[~mask] = w
+            return out
         assert status == OK
         return np.array(v)[self.keep]
 
@@ -164,6 +177,7 @@ class Host:
             assert s3 == ERROR
         else:
             assert s3 in (OK, ERROR)  # a bad parameter value is refused here
+            self.init_failed = s3 != OK
             if s3 == OK:
                 self.mode = "step"
 
@@ -183,6 +197,11 @@ class Host:
     def op_get_real(self, vrs):
         status, _ = self.call("getReal", vrs)
         valid = all(0 <= v < self.spec.n_real for v in vrs)
+        if valid and self.mode == "initialization" and self.init_failed:
+            outputs = {vr for vr, m in zip(self.keep, self._outputs_mask(), strict=True) if m}
+            if any(v in outputs for v in vrs):
+                assert status in (OK, ERROR), (vrs, status)  # the equilibrium they need
+                return
         assert status == (OK if valid else ERROR), (vrs, status)
 
     def op_set_integer(self, vrs, vals):
@@ -293,6 +312,7 @@ class Host:
         status, _ = self.call("reset")
         assert status == OK
         self.mode, self.time = "instantiated", 0.0
+        self.init_failed = False
 
     # ---------------------------------------------------------------- end
     def reference_step(self) -> np.ndarray:
@@ -416,6 +436,30 @@ test_biology_fmu_survives_random_fmi_call_sequences = _fuzz("Biology", 25, True)
 test_mechanics_fmu_survives_random_fmi_call_sequences = _fuzz("Mechanics", 15, True)
 test_biology_fmu_fuzz_many = pytest.mark.slow(_fuzz("Biology", 400, False))
 test_mechanics_fmu_fuzz_many = pytest.mark.slow(_fuzz("Mechanics", 150, False))
+
+
+def test_an_initial_equilibrium_that_fails_refuses_the_outputs_and_the_fmu_stays_usable(specs):
+    """Found by the random runs: a density of 1e300 set before the initialization makes
+    the initial equilibrium's stress non-finite. exitInitializationMode is refused, the
+    outputs (which need that equilibrium) are refused too, the inputs and parameters stay
+    readable, and with a good density the FMU initializes and steps."""
+    spec = specs["Mechanics"]
+    host = Host(spec)
+    try:
+        host.op_get_real([0])
+        host.op_set_real([0], [1e300])
+        host.op_init(0.0, [])
+        assert host.mode == "initialization" and host.init_failed
+        before = host.reals()
+        assert np.isnan(before[host._outputs_mask()]).all()
+        assert before[0] == 1e300
+        host.op_do_step(0.05, 0.0)  # refused: not in step mode; nothing changed
+        host.op_init(0.0, [([0], [900.0])])
+        assert host.mode == "step" and not host.init_failed
+        host.op_do_step(0.05, 0.0)
+        assert host.time == pytest.approx(0.05)
+    finally:
+        host.close()
 
 
 def test_garbage_state_bytes_are_refused_and_fmu_stays_usable(specs):
