@@ -95,9 +95,9 @@ def test_a_cycling_chord_run_is_given_up_for_full_newton_at_once():
     already factorized: it would repeat itself until max_iter (a paper-size coupling step
     once spent 25 iterations and 16 factorizations so). The run stops at the repeat, one
     factorization made (newton_solve then goes on with full Newton from the start).
-    With ``restart_growth = 1`` (every growing residual sends the run back to its best
-    iterate); with the default the accelerated step (2.4 times the residual) is kept and
-    the run converges from there."""
+    This is with ``restart_growth = 1`` (every growing residual sends the run back to its
+    best iterate); with the default the accelerated step (2.4 times the residual) is kept
+    and the run converges from there, in at most 3 factorizations."""
     import scipy.sparse as sp
 
     from mechanics import newton
@@ -155,8 +155,7 @@ def _stiff_spring_run(a, restart_growth, monkeypatch, **cfg):
     first = newton._newton_run(
         evaluate, np.zeros(1), 1.0, np.array([0]), 1.0, config, 1.0, cache, residual
     )
-    del at[:]
-    cache.clear()
+    cache.clear()  # the whole solve again, from the same kept factorization
     cache.factor(evaluate(np.zeros(1), 1.0)[1], np.zeros(1))
     del at[:]
     u, result = newton.newton_solve(
