@@ -615,7 +615,7 @@ def generate_msh(
     path = Path(path)
     was_init = gmsh.isInitialized()
     if not was_init:
-        gmsh.initialize(interruptible=False)
+        _initialize_gmsh(gmsh)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.NumThreads", 1)
@@ -650,6 +650,39 @@ def generate_msh(
         if not was_init:
             gmsh.finalize()
     return path
+
+
+def _initialize_gmsh(gmsh) -> None:
+    """``gmsh.initialize`` that leaves the process's SIGPIPE disposition as it was.
+
+    The gmsh library sets SIGPIPE back to its default action, terminate, the first time it
+    is initialized in a process. Python ignores SIGPIPE (a write to a closed pipe raises
+    ``BrokenPipeError``, which the study's parent catches when it tells a worker that has
+    already exited to stop). Without this, a process that had meshed a femur could be
+    killed silently, exit status 141, by such a write. The disposition is read and put
+    back through the C library's ``signal`` (process-wide, from any thread, unlike
+    ``signal.signal``, which only the main thread may call).
+    """
+    import ctypes
+    import signal
+
+    sigpipe = getattr(signal, "SIGPIPE", None)
+    try:
+        libc = ctypes.CDLL(None)
+        set_handler = libc.signal
+        set_handler.restype = ctypes.c_void_p
+        set_handler.argtypes = (ctypes.c_int, ctypes.c_void_p)
+    except (OSError, AttributeError):  # pragma: no cover - no C library signal()
+        sigpipe = None
+    if sigpipe is None:  # pragma: no cover - a platform without SIGPIPE
+        gmsh.initialize(interruptible=False)
+        return
+    # read the disposition (setting SIG_IGN meanwhile), initialize, put it back
+    previous = set_handler(int(sigpipe), ctypes.c_void_p(1))  # SIG_IGN = (void *) 1
+    try:
+        gmsh.initialize(interruptible=False)
+    finally:
+        set_handler(int(sigpipe), ctypes.c_void_p(previous))
 
 
 def build_femur(variant: str, size: str, p: FemurParameters | None = None) -> TaggedMesh:

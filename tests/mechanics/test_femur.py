@@ -315,3 +315,38 @@ def test_custom_parameters_change_the_geometry():
     a = areas(tm)[tm.regions["head"]].sum()
     assert a == pytest.approx(math.pi * 23.0**2, rel=3e-3)
     assert set(tm.zones) == {"zone2", "zone4"}
+
+
+def test_meshing_leaves_sigpipe_ignored_so_a_closed_pipe_is_an_error_not_a_kill():
+    """The gmsh library resets SIGPIPE to terminate when first initialized. A study's
+    parent that had meshed then died silently (exit status 141) when it told a worker that
+    had already exited to stop. In a fresh process: mesh a femur (from a thread too, as the
+    read-out does), then write to a pipe without a reader: BrokenPipeError, as Python
+    promises, and the process goes on."""
+    import subprocess
+    import sys
+
+    code = """
+import os, threading
+from mechanics.femur import build_femur
+
+def ignored():
+    for line in open("/proc/self/status"):
+        if line.startswith("SigIgn"):
+            return bool(int(line.split()[1], 16) & (1 << 12))
+
+assert ignored()
+t = threading.Thread(target=build_femur, args=("fp", "coarse"))
+t.start()
+t.join()
+assert ignored(), "SIGPIPE no longer ignored after meshing"
+r, w = os.pipe()
+os.close(r)
+try:
+    os.write(w, b"x")
+except BrokenPipeError:
+    print("alive")
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+    assert out.stdout.strip() == "alive"
