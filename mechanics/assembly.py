@@ -35,7 +35,7 @@ from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
 from .errors import BoundaryError, ConfigError, DensityError, MaterialError
 from .materials import Response, neo_hookean, neo_hookean_stress, saint_venant_kirchhoff
 from .mesh import BONE_REGIONS, TaggedMesh
-from .newton import StepFailure
+from .newton import INADMISSIBLE_STRETCH, NONFINITE_STRESS, StepFailure
 from .projection import NodalP1, p1_at_quadrature
 
 
@@ -395,7 +395,7 @@ class ElasticityAssembly:
             tangent=tangent,
         )
         if not (np.all(r.J > 0.0) and np.all(np.isfinite(r.lambda3))):
-            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+            raise StepFailure(INADMISSIBLE_STRETCH)
         return r
 
     def _side_force(self, u: np.ndarray) -> np.ndarray | None:
@@ -589,9 +589,9 @@ class ElasticityAssembly:
                     P = np.empty_like(F)
                 P[:, :, el] = Pg
         if bad:
-            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+            raise StepFailure(INADMISSIBLE_STRETCH)
         if not np.isfinite(np.sum(P)):
-            raise StepFailure("non-finite stress")
+            raise StepFailure(NONFINITE_STRESS)
         return P
 
     def _stress(self, u: np.ndarray, rho: np.ndarray, tangent: bool):
@@ -610,7 +610,7 @@ class ElasticityAssembly:
             if not np.all(r.J > 0.0) or not np.all(np.isfinite(r.lambda3)):
                 bad = True
         if bad:
-            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+            raise StepFailure(INADMISSIBLE_STRETCH)
         if self.bone_elements.size:
             w, _ = self._density_factor(rho)
             be = self.bone_elements
@@ -618,7 +618,7 @@ class ElasticityAssembly:
             if tangent:
                 A[:, :, :, :, be] *= w
         if not np.all(np.isfinite(P)):
-            raise StepFailure("non-finite stress")
+            raise StepFailure(NONFINITE_STRESS)
         return P, A
 
     @property
@@ -639,9 +639,9 @@ class ElasticityAssembly:
 
     def _ck_status(self, st: int) -> None:
         if st == 1:
-            raise StepFailure("J <= 0 or no out-of-plane stretch at some quadrature point")
+            raise StepFailure(INADMISSIBLE_STRETCH)
         if st == 2:
-            raise StepFailure("non-finite stress")
+            raise StepFailure(NONFINITE_STRESS)
 
     def pass_context(self) -> tuple:
         """The kept results of the last residual pass and their buffers (an opaque tuple).

@@ -57,6 +57,12 @@ class StepFailure(Exception):
     """Raised by an ``evaluate`` callable when the state is inadmissible (e.g. J <= 0)."""
 
 
+#: What an inadmissible state is (the messages of :class:`StepFailure` and of the
+#: post-processing's ``ValueError``)
+INADMISSIBLE_STRETCH = "J <= 0 or no out-of-plane stretch at some quadrature point"
+NONFINITE_STRESS = "non-finite stress"
+
+
 @dataclass(frozen=True, kw_only=True)
 class NewtonResult:
     """Outcome of a (substepped) Newton solve.

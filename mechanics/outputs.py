@@ -13,6 +13,7 @@ import scipy.sparse as sp
 
 from .failure import failure_energy
 from .materials import neo_hookean, neo_hookean_stress
+from .newton import INADMISSIBLE_STRETCH, NONFINITE_STRESS
 from .projection import NodalP1
 
 
@@ -130,12 +131,9 @@ class SolutionOutputs:
             if bone.any():
                 psi[el[bone]] = r.psi[bone]
         if not admissible:
-            raise ValueError(
-                "inadmissible displacement: J <= 0 or no out-of-plane stretch at some "
-                "quadrature point"
-            )
+            raise ValueError(f"inadmissible displacement: {INADMISSIBLE_STRETCH}")
         if not np.isfinite(np.sum(P)):
-            raise ValueError("inadmissible displacement: non-finite stress")
+            raise ValueError(f"inadmissible displacement: {NONFINITE_STRESS}")
         sig = np.zeros((3, 3, n_el, Q))
         J = (F[0, 0] * F[1, 1] - F[0, 1] * F[1, 0]) * l3
         sig[:2, :2] = np.einsum("aJeq,bJeq->abeq", P, F) / J
