@@ -96,7 +96,9 @@ WARM_START_DESCRIPTION = (
     "deserialized, or restored with no step computed yet, is always restored as in 0. "
     "1 also acts at every step, restores or not: the solver keeps one factorization "
     "instead of four and factorizes again after a slow solve, so even a run without "
-    "state calls differs from 0 within the Newton tolerance."
+    "state calls differs from 0 within the Newton tolerance; and a solve may stop at "
+    "newton.forcing times its initial residual (for a master that repeats each step "
+    "until the coupling converges; with 0 every solve is exact)."
 )
 
 

@@ -149,7 +149,10 @@ class NewtonConfig:
         Only for warm starts: a solve from ``u = 0`` (the first solve of a run, a
         restored unloaded state) is always solved to the full tolerance. Not for
         stand-alone solves from a guess, which would only be accurate to
-        ``forcing``. Example 2 uses 0.1.
+        ``forcing``: only where the solver's factorization cache allows it
+        (``FactorCache.inexact``, on in the ``"latest"`` warm-start mode of
+        :class:`mechanics.state.SolverState`, off in its ``"state"`` mode). Example 2
+        uses 0.1.
     factorization
         Sparse factorization of the tangent (:class:`mechanics.linalg.FactorCache`):
         ``"auto"`` (default) CHOLMOD supernodal Cholesky when ``cvxopt`` is installed

@@ -248,6 +248,13 @@ class FactorCache:
         factorizes again at its initial guess when the solves since the current
         factorization made more than this many iterations beyond their first
         (:data:`EXCESS_REFRESH`). Off in exact-restore mode, as ``refresh``.
+    inexact
+        Whether solves may stop at the forcing test (``NewtonConfig.forcing > 0``).
+        An inexact solve is accurate only to ``forcing`` times its initial residual;
+        that error shrinks only when each solve starts from the previous iterate of a
+        loop that repeats the step until it converges. So an owner in exact-restore
+        mode, whose every solve starts from the step's start, turns it off
+        (:meth:`use_latest`); default True.
     symmetric_per_pattern
         Test the symmetry (two sparse products, about 11 ms at paper FP) only for the
         first tangent of each sparsity pattern, and take the answer for the later
@@ -298,6 +305,7 @@ class FactorCache:
         refresh: int = 0,
         excess_refresh: int = 0,
         symmetric_per_pattern: bool = False,
+        inexact: bool = True,
     ) -> None:
         if not 0.0 < rate < 1.0:
             raise ValueError(f"FactorCache rate={rate!r} must be in (0, 1)")
@@ -339,6 +347,7 @@ class FactorCache:
         self.stale_iterations = 0
         self.excess_refresh = int(excess_refresh)
         self.excess_iterations = 0
+        self.inexact = bool(inexact)
         self.context: np.ndarray = np.zeros(0)
         self._lus: OrderedDict[bytes, tuple[_SuperLUFactor | _CholmodFactor, tuple]] = OrderedDict()
         self._key: bytes | None = None
@@ -416,11 +425,14 @@ class FactorCache:
         """Set the refresh rule for an owner's rollback mode.
 
         ``latest`` (each solve starts from the latest solution, no bit-identical
-        repeats needed): ``refresh = LATEST_REFRESH`` and ``excess_refresh =
-        EXCESS_REFRESH``; otherwise (exact restores) both off.
+        repeats needed): ``refresh = LATEST_REFRESH``, ``excess_refresh =
+        EXCESS_REFRESH`` and inexact solves allowed; otherwise (exact restores: every
+        solve of a step starts from the step's start, so an inexact solve's error
+        would not shrink as a coupling loop converges) all three off.
         """
         self.refresh = LATEST_REFRESH if latest else 0
         self.excess_refresh = EXCESS_REFRESH if latest else 0
+        self.inexact = bool(latest)
 
     def _evict(self, n_keep: int) -> None:
         """Drop the oldest factorizations down to ``n_keep``, the :attr:`pinned` ones last."""

@@ -216,7 +216,8 @@ def _newton_run(
     # the forcing stop only for warm starts (from a previous solution); a solve from
     # u = 0 (a cold start: the first solve of a run, a restored unloaded state) is
     # exact. Decided from the start itself, so a restored state repeats the same way
-    inexact = cfg.forcing > 0.0 and fast and bool(np.any(u[free] != 0.0))
+    # (and only where the cache's owner allows it: FactorCache.inexact)
+    inexact = cfg.forcing > 0.0 and fast and cache.inexact and bool(np.any(u[free] != 0.0))
     if fast and full:
         cache.clear()
     chord = fast and not full and (cache.lu is not None or cache.cold_chord)

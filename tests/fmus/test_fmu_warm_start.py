@@ -418,3 +418,27 @@ def test_latest_without_restores_changes_only_the_refresh_rule(open_fmu):
     # solve slower than LATEST_REFRESH chord iterations would factorize again with 1
     assert f1 >= f0
     np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-6 * np.abs(p0).max())
+
+
+def test_forcing_makes_no_inexact_solve_with_warm_start_0(open_fmu):
+    """An FMU stepped alone after a load jump, newton.forcing = 0.1 and warm_start = 0.
+
+    An inexact solve would be accurate only to 0.1 of the jump's residual (about 11 %
+    in the head displacement here), and the next step with the same inputs would keep
+    that answer; with warm_start = 0 every solve is exact, so the equilibrium is the
+    one of newton.forcing = 0 at every step.
+    """
+    runs = {}
+    for forcing in (0.0, 0.1):
+        m = open_fmu("Mechanics", f"f{forcing}")
+        m.slave.setupExperiment(startTime=0.0)
+        m.slave.enterInitializationMode()
+        m.set(**{"newton.forcing": forcing, "load": 100.0})
+        m.slave.exitInitializationMode()
+        out = []
+        for k in range(3):
+            m.set(load=1700.0)
+            m.slave.doStep(0.05 * k, 0.05)
+            out.append(m.get(["head_displacement.y", "max_von_mises"]))
+        runs[forcing] = np.array(out)
+    np.testing.assert_allclose(runs[0.1], runs[0.0], rtol=1e-7)
