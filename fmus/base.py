@@ -232,6 +232,8 @@ class VectorCore:
         self._initial_stale = True
         self.time = 0.0
         self.start_time = 0.0
+        #: the stop time of the experiment, when the host defined one (None: none)
+        self.stop_time: float | None = None
         #: the wanted time whose result file is written when the FMU leaves it
         #: (``result_when = 1``; None: none due)
         self._pending_result: float | None = None
@@ -593,11 +595,13 @@ class VectorCore:
     def _zero_list(self, vrs, *_):
         return [0] * len(vrs)
 
-    def _checked_vrs(self, vrs, n: int, kind: str) -> np.ndarray:
-        idx = np.asarray(vrs, dtype=np.intp)
+    def _checked_vrs(self, vrs, n: int, kind: str, offset: int = 0) -> np.ndarray:
+        """Indices ``vrs - offset`` of the ``n`` variables of ``kind``; FmuError names a bad one."""
+        idx = np.asarray(vrs, dtype=np.intp) - offset
         if idx.size and (idx.min() < 0 or idx.max() >= n):
             bad = idx[(idx < 0) | (idx >= n)][0]
-            raise FmuError(f"value reference {int(bad)} is not a {kind} variable")
+            article = "an" if kind[0] in "AEIOU" else "a"
+            raise FmuError(f"value reference {int(bad) + offset} is not {article} {kind} variable")
         return idx
 
     @guarded(default=_nan_list)
@@ -668,17 +672,13 @@ class VectorCore:
     @guarded(default=_zero_list)
     def get_integer(self, vrs) -> list[int]:
         """Integer values (value references after the Real ones)."""
-        idx = self._checked_vrs(
-            np.asarray(vrs, dtype=np.intp) - self.n_real, len(self._int_specs), "Integer"
-        )
+        idx = self._checked_vrs(vrs, len(self._int_specs), "Integer", self.n_real)
         return self._int_values[idx].tolist()
 
     @guarded()
     def set_integer(self, vrs, values) -> None:
         """Set Integer parameters (before the end of initialization only)."""
-        idx = self._checked_vrs(
-            np.asarray(vrs, dtype=np.intp) - self.n_real, len(self._int_specs), "Integer"
-        )
+        idx = self._checked_vrs(vrs, len(self._int_specs), "Integer", self.n_real)
         if self.mode not in (INSTANTIATED, INITIALIZATION):
             raise FmuError(f"parameters cannot be set in {self.mode} mode")
         vals = np.asarray(values, dtype=np.int64)
@@ -688,10 +688,13 @@ class VectorCore:
                 spec.maximum is not None and v > spec.maximum
             ):
                 hint = f" ({spec.choices})" if spec.choices else ""
-                raise FmuError(
-                    f"{spec.name} = {v} is outside [{spec.minimum}, {spec.maximum}]{hint}; "
-                    "nothing stored"
-                )
+                if spec.maximum is None:
+                    allowed = f"below the minimum {spec.minimum}"
+                elif spec.minimum is None:
+                    allowed = f"above the maximum {spec.maximum}"
+                else:
+                    allowed = f"outside [{spec.minimum}, {spec.maximum}]"
+                raise FmuError(f"{spec.name} = {v} is {allowed}{hint}; nothing stored")
         self._int_values[idx] = vals
         self._initial_stale = True
 
@@ -705,9 +708,7 @@ class VectorCore:
     @guarded(default=lambda self, vrs, *a: [""] * len(vrs))
     def get_string(self, vrs) -> list[str]:
         """String values (value references after the Integer ones)."""
-        idx = self._checked_vrs(
-            np.asarray(vrs, dtype=np.intp) - self._str_vr0, len(self._str_specs), "String"
-        )
+        idx = self._checked_vrs(vrs, len(self._str_specs), "String", self._str_vr0)
         return [self._str_values[i] for i in idx.tolist()]
 
     @guarded()
@@ -717,9 +718,7 @@ class VectorCore:
     @guarded()
     def set_string(self, vrs, values) -> None:
         """Set String parameters (before the end of initialization only)."""
-        idx = self._checked_vrs(
-            np.asarray(vrs, dtype=np.intp) - self._str_vr0, len(self._str_specs), "String"
-        )
+        idx = self._checked_vrs(vrs, len(self._str_specs), "String", self._str_vr0)
         if self.mode not in (INSTANTIATED, INITIALIZATION):
             raise FmuError(f"parameters cannot be set in {self.mode} mode")
         vals = [str(v) for v in values]
@@ -740,8 +739,11 @@ class VectorCore:
             raise FmuError(f"start time {start_time!r} must be finite")
         if stop_time is not None and not np.isfinite(stop_time):
             raise FmuError(f"stop time {stop_time!r} must be finite")
+        if stop_time is not None and stop_time < start_time:
+            raise FmuError(f"stop time {stop_time!r} is before the start time {start_time!r}")
         self.start_time = float(start_time)
         self.time = float(start_time)
+        self.stop_time = None if stop_time is None else float(stop_time)
 
     @guarded()
     def enter_initialization_mode(self) -> None:
@@ -775,10 +777,18 @@ class VectorCore:
         if not (np.isfinite(step_size) and step_size > 0):
             raise FmuError(f"step size {step_size!r} must be positive and finite")
         tol = 1e-9 * max(1.0, abs(self.time), abs(step_size))
-        if abs(current_time - self.time) > tol:
+        if not abs(current_time - self.time) <= tol:  # also a NaN current time
             raise FmuError(
                 f"current communication point {current_time!r} differs from the FMU time "
                 f"{self.time!r} (restore a state to go back)"
+            )
+        stop = self.stop_time
+        if stop is not None and self.time + step_size > stop + 1e-9 * max(
+            1.0, abs(stop), abs(step_size)
+        ):
+            raise FmuError(
+                f"the step from {current_time!r} by {step_size!r} ends past the stop time "
+                f"{stop!r} of the experiment"
             )
         self._flush_result()  # the FMU leaves the communication point it is at
         ok, message = self.on_step(float(self.time), float(step_size))
@@ -1009,7 +1019,15 @@ class VectorCore:
             if state.get("__format__") != STATE_FORMAT:
                 raise FmuError("not an FMU state of this FMU (format mismatch)")
         except Exception as exc:  # noqa: BLE001 - any unreadable byte string
-            why = exc if isinstance(exc, FmuError) else f"{type(exc).__name__}: {exc}"
+            if isinstance(exc, FmuError):
+                why = str(exc)
+            elif isinstance(exc, ValueError) and "pickle" in str(exc):
+                # bytes that are no .npz archive: numpy takes them for pickled data, and
+                # its advice to unpickle them would be wrong here (a state from outside is
+                # never unpickled: it could run code)
+                why = "not an archive of the FMU's state arrays"
+            else:
+                why = f"{type(exc).__name__}: {exc}"
             msg = f"the {len(data)} bytes are not an FMU state ({why})"
             for refuse in _REFUSE_STATE:
                 refuse(msg.encode("utf-8", "replace"))

@@ -164,8 +164,19 @@ class BiologyModel(VectorCore):
         Runs in Initialization Mode whenever a host reads an output after setting a
         parameter or input, and at its end if needed.
         """
-        self.params = self._build_params()
-        if self.integer("rho_initial_source") == 1:
+        params = self._build_params()
+        field = self.integer("rho_initial_source") == 1
+        rho0 = self.array("rho_initial_field") if field else np.array([self.real("rho_initial")])
+        lo, hi = params.rho_min, params.rho_max
+        bad = np.flatnonzero((rho0 < lo) | (rho0 > hi))
+        if bad.size:
+            name = f"rho_initial_field[{bad[0] + 1}]" if field else "rho_initial"
+            raise FmuError(
+                f"{name} = {float(rho0[bad[0]])!r} kg/m3 is outside [rho_min, rho_max] = "
+                f"[{lo!r}, {hi!r}]" + (f" ({bad.size} nodes)" if field and bad.size > 1 else "")
+            )
+        self.params = params
+        if field:
             self.set_array("rho", self.array("rho_initial_field"))
         else:
             self.set_array("rho", self.real("rho_initial"))

@@ -42,6 +42,7 @@
 
 #include "fmi2Functions.h"
 
+#include <math.h>
 #include <pthread.h>
 
 /* Fast Real exchange (see bone_cosim_register_fast): 0 = done, else the message in msg. */
@@ -70,6 +71,10 @@ typedef struct {
     size_t n_buffer;
     const unsigned char* direct;
     const volatile int* current;
+    /* the stop time of fmi2SetupExperiment, when defined (pythonfmu's wrapper passes
+     * only the start time to the slave) */
+    int stop_defined;
+    double stop_time;
 } Shim;
 
 static void* g_lib = NULL;
@@ -200,7 +205,21 @@ fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t n,
 fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDef, fmi2Real tol,
     fmi2Real start, fmi2Boolean stopDef, fmi2Real stop)
 {
-    SHIM(c) return merge(s, p_fmi2SetupExperiment(s->inner, tolDef, tol, start, stopDef, stop));
+    SHIM(c)
+    if (stopDef && !(isfinite(stop) && (!isfinite(start) || stop >= start))) {
+        char msg[256];
+        snprintf(msg, sizeof msg,
+            "fmi2SetupExperiment: stop time %.17g must be finite and not before the start time %.17g",
+            stop, start);
+        host_log(s, fmi2Error, msg);
+        return fmi2Error;
+    }
+    fmi2Status r = merge(s, p_fmi2SetupExperiment(s->inner, tolDef, tol, start, stopDef, stop));
+    if (r < fmi2Error) {
+        s->stop_defined = stopDef ? 1 : 0;
+        s->stop_time = stop;
+    }
+    return r;
 }
 
 fmi2Status fmi2EnterInitializationMode(fmi2Component c)
@@ -226,6 +245,7 @@ fmi2Status fmi2Reset(fmi2Component c)
     s->direct = NULL;
     s->current = NULL;
     s->n_buffer = 0;
+    s->stop_defined = 0;
     g_pending = s;
     fmi2Status r = p_fmi2Reset(s->inner);
     g_pending = NULL;
@@ -396,10 +416,10 @@ fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* st)
     SHIM(c)
     if (!st) return fmi2Error;
     fmi2FMUstate fresh = NULL;
-    if (*st) { /* FMI: overwrite the given state */
+    if (*st && is_state(*st)) { /* FMI: overwrite the given state */
         forget_state(*st);
         p_fmi2FreeFMUstate(s->inner, st);
-    }
+    } /* a pointer that is no live state (freed already) is not freed again */
     fmi2Status r = merge(s, p_fmi2GetFMUstate(s->inner, &fresh));
     *st = fresh;
     if (r < fmi2Error) remember_state(fresh);
@@ -410,6 +430,10 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate st)
 {
     SHIM(c)
     if (!st) { host_log(s, fmi2Error, "fmi2SetFMUstate: NULL state"); return fmi2Error; }
+    if (!is_state(st)) {
+        host_log(s, fmi2Error, "fmi2SetFMUstate: not a state of this FMU (freed, or never handed out)");
+        return fmi2Error;
+    }
     return merge(s, p_fmi2SetFMUstate(s->inner, st));
 }
 
@@ -424,6 +448,12 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate* st)
         return merge(s, p_fmi2FreeFMUstate(s->inner, &own));
     }
     if (!*st) return fmi2OK;
+    if (!is_state(*st)) {
+        /* freed already (or never handed out): freeing it again would release memory
+         * that is no longer the state's */
+        host_log(s, fmi2Error, "fmi2FreeFMUstate: not a state of this FMU (freed already, or never handed out)");
+        return fmi2Error;
+    }
     forget_state(*st);
     fmi2Status r = merge(s, p_fmi2FreeFMUstate(s->inner, st));
     *st = NULL;
@@ -432,12 +462,24 @@ fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate* st)
 
 fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate st, size_t* size)
 {
-    SHIM(c) return merge(s, p_fmi2SerializedFMUstateSize(s->inner, st, size));
+    SHIM(c)
+    if (!st || !size) { host_log(s, fmi2Error, "fmi2SerializedFMUstateSize: NULL argument"); return fmi2Error; }
+    if (!is_state(st)) {
+        host_log(s, fmi2Error, "fmi2SerializedFMUstateSize: not a state of this FMU (freed, or never handed out)");
+        return fmi2Error;
+    }
+    return merge(s, p_fmi2SerializedFMUstateSize(s->inner, st, size));
 }
 
 fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate st, fmi2Byte b[], size_t n)
 {
-    SHIM(c) return merge(s, p_fmi2SerializeFMUstate(s->inner, st, b, n));
+    SHIM(c)
+    if (!st || (n && !b)) { host_log(s, fmi2Error, "fmi2SerializeFMUstate: NULL argument"); return fmi2Error; }
+    if (!is_state(st)) {
+        host_log(s, fmi2Error, "fmi2SerializeFMUstate: not a state of this FMU (freed, or never handed out)");
+        return fmi2Error;
+    }
+    return merge(s, p_fmi2SerializeFMUstate(s->inner, st, b, n));
 }
 
 fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n,
@@ -500,7 +542,23 @@ fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReferenc
 
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean noSetPrior)
 {
-    SHIM(c) return merge(s, p_fmi2DoStep(s->inner, t, h, noSetPrior));
+    SHIM(c)
+    if (s->stop_defined && isfinite(t) && isfinite(h)) {
+        /* FMI 2.0, fmi2SetupExperiment: a step past a defined stop time is an error
+         * (within round-off of the communication points) */
+        double a = s->stop_time < 0 ? -s->stop_time : s->stop_time, b = h < 0 ? -h : h;
+        double scale = a > b ? a : b;
+        double end = t + h, tol = 1e-9 * (scale > 1.0 ? scale : 1.0);
+        if (end > s->stop_time + tol) {
+            char msg[256];
+            snprintf(msg, sizeof msg,
+                "fmi2DoStep: the step from %.17g by %.17g ends past the stop time %.17g "
+                "given to fmi2SetupExperiment", t, h, s->stop_time);
+            host_log(s, fmi2Error, msg);
+            return fmi2Error;
+        }
+    }
+    return merge(s, p_fmi2DoStep(s->inner, t, h, noSetPrior));
 }
 
 fmi2Status fmi2CancelStep(fmi2Component c)

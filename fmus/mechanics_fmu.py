@@ -63,7 +63,12 @@ import numpy as np
 
 from fmus import config_io
 from fmus.base import FmuError, VectorCore, VectorSlave
+from mechanics.config import INTORDER_RANGE
 from mechanics.state import SolverState
+
+#: (minimum, maximum) of the Integer parameters taken from ``MechanicsConfig`` (default
+#: (1, None)), as the configuration checks them
+INTEGER_BOUNDS = {"intorder": INTORDER_RANGE, "newton.max_substeps": (0, None)}
 
 #: Load kinds whose history the FMU can apply itself (``load_history = 1``): those that
 #: need no file outside the FMU.
@@ -135,6 +140,7 @@ class MechanicsModel(VectorCore):
             self.n_nodes = int(c["nodes"].size)
             self.zone_names = [str(z) for z in c["zone_names"]]
         leaves = config_io.numeric_leaves(self._tree)
+        self._param_starts = dict(leaves)
         self._register_variables(leaves)
         from mechanics.activities import LoadConfig
 
@@ -262,7 +268,10 @@ class MechanicsModel(VectorCore):
                 start=leaves[k],
             )
         for k in self._int_params:
-            self.add_integer(k, description=f"MechanicsConfig.{k}", start=leaves[k], minimum=1)
+            lo, hi = INTEGER_BOUNDS.get(k, (1, None))
+            self.add_integer(
+                k, description=f"MechanicsConfig.{k}", start=leaves[k], minimum=lo, maximum=hi
+            )
         # FMU-level option, not a MechanicsConfig field (registered last: the value
         # references of the other Integer parameters are unchanged)
         self.add_integer(
@@ -462,6 +471,27 @@ class MechanicsModel(VectorCore):
         values.update({k: self.integer(k) for k in self._int_params})
         return values
 
+    def _check_material_regions(self, values: dict) -> None:
+        """Refuse a changed material parameter of a region this FMU's mesh does not have.
+
+        The configuration carries every material (e.g. ``cortical`` and ``spongy`` for an
+        FMU whose homogeneous mesh has the one region ``bone``); such a value would be
+        silently without effect.
+        """
+        regions = set(self._tmesh.regions)
+        for k, v in values.items():
+            parts = k.split(".")
+            if (
+                parts[0] == "materials"
+                and len(parts) == 3
+                and parts[1] not in regions
+                and v != self._param_starts.get(k)
+            ):
+                raise FmuError(
+                    f"{k} = {v!r} has no effect: the mesh of this FMU has no region "
+                    f"{parts[1]!r} (its regions: {', '.join(sorted(regions))})"
+                )
+
     def _ensure_solver(self) -> bool:
         """(Re)build the solver when the parameters differ from the current one's.
 
@@ -481,6 +511,7 @@ class MechanicsModel(VectorCore):
             raise FmuError(f"invalid parameter: {exc}") from None
         if self._tmesh is None:
             self._tmesh = load_tagged_mesh(self.resources_dir / "model" / "mesh.npz")
+        self._check_material_regions(values)
         solver = MechanicsSolver(self._tmesh, config)
         if solver.n_coupling != self.n_nodes:
             raise FmuError(

@@ -19,6 +19,9 @@ from .errors import ConfigError, MaterialError
 #: others are implants).
 BONE_REGIONS = ("cortical", "spongy", "bone")
 
+#: Quadrature orders of ``MechanicsConfig.intorder``: scikit-fem's triangle rules.
+INTORDER_RANGE = (2, 19)
+
 
 def _check_positive(owner: str, name: str, value: float, *, allow_zero: bool = False) -> None:
     ok = math.isfinite(value) and (value >= 0.0 if allow_zero else value > 0.0)
@@ -265,7 +268,8 @@ class MechanicsConfig:
         Boundary name -> constrained components, ``"xy"`` (u = 0), ``"x"`` or
         ``"y"`` (rollers). Default: ``{"fixed": "xy"}``.
     intorder
-        Quadrature order on triangles (4: 6 points, exact for P2 linear elasticity).
+        Quadrature order on triangles (4: 6 points, exact for P2 linear elasticity),
+        within :data:`INTORDER_RANGE`.
     kernels
         Element kernels of the Newton residual, tangent and psi
         (:mod:`mechanics.ckernels`): ``"auto"`` (default) or ``"c"``, the compiled C
@@ -326,8 +330,12 @@ class MechanicsConfig:
                 )
         if not self.supports:
             raise ConfigError("MechanicsConfig.supports is empty: the problem needs supports")
-        if self.intorder < 2:
-            raise ConfigError(f"MechanicsConfig.intorder must be >= 2, got {self.intorder!r}")
+        lo, hi = INTORDER_RANGE
+        if not lo <= self.intorder <= hi:
+            raise ConfigError(
+                f"MechanicsConfig.intorder must be in [{lo}, {hi}] (the quadrature orders "
+                f"on triangles that scikit-fem has), got {self.intorder!r}"
+            )
 
     @staticmethod
     def support_components(spec: str) -> tuple[int, ...]:

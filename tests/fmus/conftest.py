@@ -62,6 +62,10 @@ class Fmu:
         )
         self.slave.instantiate(loggingOn=False)
 
+    def md_start(self, name: str):
+        """The start value of variable ``name`` in the modelDescription."""
+        return next(v.start for v in self.md.modelVariables if v.name == name)
+
     def array_vrs(self, base: str) -> list[int]:
         n = sum(1 for k in self.vr if k.startswith(base + "["))
         return [self.vr[f"{base}[{i}]"] for i in range(1, n + 1)]

@@ -206,6 +206,48 @@ def test_a_state_passed_itself_to_free_is_freed(open_fmu):
     assert np.array_equal(m.get_array("psi"), after)
 
 
+def test_a_null_or_freed_state_is_refused_and_the_instance_goes_on(open_fmu, capsys):
+    """The state calls check that the state is one handed out and not freed.
+
+    Before, serializing a NULL state was a fatal error of the instance, serializing or
+    freeing a freed one read freed memory (a segmentation fault of the host).
+    """
+    import ctypes
+
+    m = open_fmu("Mechanics", "stale")
+    m.init(load=1000.0)
+    psi0 = m.get_array("psi")
+
+    def fn(name, *argtypes):  # a prototype of its own, no fmpy status check
+        addr = ctypes.cast(getattr(m.slave.dll, name), ctypes.c_void_p).value
+        return ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, *argtypes)(addr)
+
+    size = fn("fmi2SerializedFMUstateSize", ctypes.c_void_p, ctypes.POINTER(ctypes.c_size_t))
+    serialize = fn("fmi2SerializeFMUstate", ctypes.c_void_p, ctypes.c_char_p, ctypes.c_size_t)
+    set_state = fn("fmi2SetFMUstate", ctypes.c_void_p)
+    free = fn("fmi2FreeFMUstate", ctypes.c_void_p)
+    state = m.slave.getFMUstate()
+    stale = state.value
+    m.slave.freeFMUstate(state)
+    n, buf = ctypes.c_size_t(0), ctypes.create_string_buffer(64)
+    for st in (None, stale):
+        assert size(m.slave.component, st, ctypes.byref(n)) == 3
+        assert serialize(m.slave.component, st, buf, 64) == 3
+        assert set_state(m.slave.component, st) == 3
+    holder = ctypes.c_void_p(stale)
+    assert free(m.slave.component, ctypes.addressof(holder)) == 3  # freed twice
+    out = capsys.readouterr().out
+    assert "fmi2SerializeFMUstate: not a state of this FMU" in out
+    assert "fmi2SerializedFMUstateSize: NULL argument" in out
+    assert "fmi2FreeFMUstate: not a state of this FMU" in out
+    # the instance is unharmed: a step, a new state, its bytes
+    m.slave.doStep(0.0, 0.05)
+    assert np.array_equal(m.get_array("psi"), psi0)
+    kept = m.slave.getFMUstate()
+    assert len(m.slave.serializeFMUstate(kept)) > 0
+    m.slave.freeFMUstate(kept)
+
+
 def test_instances_in_one_process_are_independent(open_fmu):
     a, b = open_fmu("Mechanics", "a"), open_fmu("Mechanics", "b")
     a.init(load=500.0)
@@ -466,3 +508,84 @@ def test_model_description_is_indented_as_minidom_would_and_the_builder_is_resto
     assert ours.startswith(b'<?xml version="1.0" encoding="UTF-8"?>\n<fmiModelDescription')
     assert b"\n\t<ModelVariables>" in ours and b"\n\t<ModelVariables>" in written
     assert pythonfmu.builder.parseString is parseString  # put back after the build
+
+
+# ---------------------------------------------------------------- host mistakes
+def test_a_nan_time_and_a_step_past_the_stop_time_are_errors(open_fmu, capsys):
+    b = open_fmu("Biology", "stop")
+    b.slave.setupExperiment(startTime=0.0, stopTime=0.1)
+    b.slave.enterInitializationMode()
+    b.slave.exitInitializationMode()
+    with pytest.raises(FMICallException) as e:
+        b.slave.doStep(float("nan"), 0.05)
+    assert status_of(e.value) == 3
+    assert "current communication point nan differs" in capsys.readouterr().out
+    for k in range(2):  # 0.05 + 0.05 ends at the stop time within round-off
+        b.slave.doStep(0.05 * k, 0.05)
+    with pytest.raises(FMICallException) as e:
+        b.slave.doStep(0.1, 0.05)
+    assert status_of(e.value) == 3
+    assert "ends past the stop time 0.10000000000000001" in capsys.readouterr().out
+    a = open_fmu("Biology", "backwards")
+    with pytest.raises(FMICallException):
+        a.slave.setupExperiment(startTime=1.0, stopTime=0.5)
+    assert "stop time 0.5 must be finite and not before the start time 1" in (
+        capsys.readouterr().out
+    )
+    a.slave.setupExperiment(startTime=1.0, stopTime=2.0)  # still instantiated: corrected
+
+
+def test_integer_and_string_errors_name_the_value_reference_given(open_fmu, capsys):
+    m = open_fmu("Mechanics", "vrs")
+    load = m.vr["load"]
+    for call, args in (
+        (m.slave.setInteger, ([load], [1])),
+        (m.slave.setInteger, ([999999], [1])),
+        (m.slave.getString, ([0],)),
+    ):
+        with pytest.raises(FMICallException):
+            call(*args)
+    out = capsys.readouterr().out
+    assert f"value reference {load} is not an Integer variable" in out
+    assert "value reference 999999 is not an Integer variable" in out
+    assert "value reference 0 is not a String variable" in out
+
+
+def test_parameters_without_effect_or_out_of_range_are_refused_naming_them(open_fmu, capsys):
+    m = open_fmu("Mechanics", "params")
+    m.slave.setupExperiment(startTime=0.0)
+    m.slave.enterInitializationMode()
+    with pytest.raises(FMICallException):
+        m.slave.setInteger([m.vr["intorder"]], [99])
+    assert "intorder = 99 is outside [2, 19]" in capsys.readouterr().out
+    m.set(**{"materials.stem.E": 5000.0})  # the healthy femur has no stem
+    with pytest.raises(FMICallException):
+        m.slave.exitInitializationMode()
+    out = capsys.readouterr().out
+    assert "materials.stem.E = 5000.0 has no effect: the mesh of this FMU has no region" in out
+    assert "(its regions: cortical, spongy)" in out
+    m.set(**{"materials.stem.E": float(m.md_start("materials.stem.E"))})
+    m.slave.exitInitializationMode()  # corrected: the start value again
+    m.slave.doStep(0.0, 0.05)
+
+    b = open_fmu("Biology", "rho0")
+    b.slave.setupExperiment(startTime=0.0)
+    b.slave.enterInitializationMode()
+    b.set(rho_initial=5000.0)
+    with pytest.raises(FMICallException):
+        b.slave.exitInitializationMode()
+    assert "rho_initial = 5000.0 kg/m3 is outside [rho_min, rho_max] = [10.0, 2000.0]" in (
+        capsys.readouterr().out
+    )
+    b.set(rho_initial=2000.0)  # on the bound: allowed
+    b.slave.exitInitializationMode()
+
+
+def test_bytes_that_are_no_state_are_refused_without_numpys_pickle_advice(open_fmu, capsys):
+    m = open_fmu("Mechanics", "garbage")
+    m.init(load=100.0)
+    with pytest.raises(FMICallException):
+        m.slave.deSerializeFMUstate(b"garbage" * 10)
+    out = capsys.readouterr().out
+    assert "the 70 bytes are not an FMU state (not an archive of the FMU's state arrays)" in out
+    assert "allow_pickle" not in out
