@@ -147,6 +147,58 @@ def _zone_avg(w: np.ndarray, f: np.ndarray) -> float:
     return float(np.dot(w, f) / sw) if sw > 0 else float("nan")
 
 
+def _checked_start(mechanics, biology, rho0, psi0, zone_weights):
+    """The start of a run, checked: ``(rho0, psi0, zone_weights)`` as float arrays.
+
+    The participants must be the right way round, ``rho0`` the biology's initial density
+    (a different one would be silently the first step's input in loose coupling), ``psi0``
+    one finite value per node, the zone weights too; otherwise CouplingConfigError naming
+    what is wrong.
+    """
+    m_out, b_out = mechanics.get_outputs(), biology.get_outputs()
+    if "psi" not in m_out or "rho" not in b_out:
+        raise CouplingConfigError(
+            "run_coupled(mechanics, biology, ...): the mechanics participant must output "
+            f"'psi' (its outputs: {sorted(m_out)}) and the biology 'rho' (its outputs: "
+            f"{sorted(b_out)}); are they swapped?"
+        )
+    psi_now = np.asarray(m_out["psi"], dtype=float)
+    n = psi_now.size
+    try:
+        rho0 = np.array(rho0, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise CouplingConfigError(f"rho0 is not an array of numbers ({exc})") from None
+    if rho0.shape != (n,):
+        raise CouplingConfigError(f"rho0 has shape {rho0.shape}, expected ({n},) (the nodes)")
+    bad = np.flatnonzero(~(np.isfinite(rho0) & (rho0 > 0)))
+    if bad.size:
+        raise CouplingConfigError(
+            f"rho0[{bad[0]}] = {float(rho0[bad[0]])!r} must be finite and positive"
+        )
+    rho_bio = np.asarray(b_out["rho"], dtype=float)
+    if rho_bio.shape != (n,) or not np.allclose(rho_bio, rho0, rtol=1e-12, atol=0.0):
+        at = ""
+        if rho_bio.shape == (n,):
+            i = int(np.argmax(np.abs(rho_bio - rho0)))
+            at = f": node {i}, {float(rho0[i])!r} against {float(rho_bio[i])!r}"
+        raise CouplingConfigError(
+            "rho0 must be the biology participant's initial density (its output 'rho')" + at
+        )
+    psi0 = psi_now if psi0 is None else np.array(psi0, dtype=float)
+    if psi0.shape != (n,) or not np.all(np.isfinite(psi0)):
+        raise CouplingConfigError(f"psi0 must be {n} finite values (shape {psi0.shape} given)")
+    weights = {}
+    for z, w in dict(zone_weights or {}).items():
+        w = np.asarray(w, dtype=float)
+        if w.shape != (n,) or not np.all(np.isfinite(w) & (w >= 0)) or not w.sum() > 0:
+            raise CouplingConfigError(
+                f"zone_weights[{z!r}] must be {n} finite, non-negative weights with a "
+                f"positive sum (shape {w.shape} given)"
+            )
+        weights[z] = w
+    return rho0, psi0, weights
+
+
 def run_coupled(
     mechanics: Participant,
     biology: Participant,
@@ -209,9 +261,7 @@ def run_coupled(
         raise CouplingConfigError(
             "coupling reference='monolithic' needs a monolithic reference object"
         )
-    rho0 = np.array(rho0, dtype=float)
-    if psi0 is None:
-        psi0 = np.asarray(mechanics.get_outputs()["psi"], dtype=float)
+    rho0, psi0, zone_weights = _checked_start(mechanics, biology, rho0, psi0, zone_weights)
     master = _Master(
         mechanics,
         biology,
@@ -224,7 +274,7 @@ def run_coupled(
     if master_state:
         master.set_state(master_state)
     res = CouplingResult(coupling=coupling, time=time)
-    zw = dict(zone_weights or {})
+    zw = zone_weights
     grid = time.grid()
     outs = list(time.output_times) or [time.t_end]
     min_h = coupling.min_macro_step if coupling.min_macro_step is not None else time.dt / 64

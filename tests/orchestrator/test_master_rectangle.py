@@ -282,3 +282,39 @@ def test_a_step_starts_at_the_last_input_and_its_first_solve_does_no_work(solver
             assert calls[i][2].startswith("initial guess is the accepted solution"), t
             unchanged += 1
     assert unchanged >= 5
+
+
+def test_a_bad_start_is_refused_before_the_first_step(solver):
+    """rho0 other than the biology's, swapped participants, bad psi0 or zone weights."""
+    from orchestrator.coupling import CouplingConfigError
+    from orchestrator.participants import ParticipantConfigError
+
+    n = solver.n_coupling
+    rho = np.full(n, RHO_REF)
+
+    def run(rho0=rho, mech_rho=rho, bio_rho=rho, swap=False, **kw):
+        mech = MechanicsParticipant(solver, load, mech_rho)
+        bio = BiologyParticipant(PARAMS, bio_rho)
+        a, b = (bio, mech) if swap else (mech, bio)
+        t = TimeConfig(t_end=0.1, dt=0.1)
+        return run_coupled(
+            a, b, t, CouplingConfig(mode="loose"), rho0=rho0, rho_ref=RHO_REF, **kw
+        )
+
+    with pytest.raises(CouplingConfigError, match="rho0 must be the biology participant's"):
+        run(rho0=np.full(n, 500.0))  # before: a silently wrong loose run
+    with pytest.raises(CouplingConfigError, match=r"rho0 has shape \(3,\)"):
+        run(rho0=np.ones(3))
+    with pytest.raises(CouplingConfigError, match="are they swapped"):
+        run(swap=True)
+    with pytest.raises(CouplingConfigError, match="psi0 must be"):
+        run(psi0=np.full(n, np.nan))
+    with pytest.raises(CouplingConfigError, match=r"zone_weights\['z'\]"):
+        run(zone_weights={"z": np.ones(n + 1)})
+    with pytest.raises(CouplingConfigError, match=r"zone_weights\['z'\]"):
+        run(zone_weights={"z": np.zeros(n)})
+    with pytest.raises(ParticipantConfigError, match=r"mechanics: rho0 has shape"):
+        run(mech_rho=np.full(n + 1, RHO_REF))
+    with pytest.raises(ParticipantConfigError, match=r"biology: rho0\[2\] = nan"):
+        run(bio_rho=np.r_[RHO_REF, RHO_REF, np.nan, np.full(n - 3, RHO_REF)])
+    assert run().times[-1] == pytest.approx(0.1)  # the good start runs
