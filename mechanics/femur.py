@@ -588,10 +588,47 @@ def _size_field(variant: str, p: FemurParameters, h: float, groups: dict[str, li
     f.setAsBackgroundMesh(mn)
 
 
+#: Seconds gmsh may take to mesh a femur of each size before the meshing is stopped
+#: (normally 0.5-2 s coarse, 2-4 s paper, 7 s paper4x on a quiet 2-core machine); the
+#: environment variable ``BONE_COSIM_MESH_TIMEOUT`` (seconds) overrides them all.
+MESH_TIMEOUT_S = {"coarse": 60.0, "medium": 90.0, "paper": 180.0, "paper4x": 600.0}
+
+#: exit status of the meshing process for a GeometryError (its message on stderr)
+_CHILD_GEOMETRY_ERROR = 3
+
+
+def mesh_timeout(size: str) -> float:
+    """The meshing time limit of ``size`` (s): :data:`MESH_TIMEOUT_S` or the environment's."""
+    import os
+
+    env = os.environ.get("BONE_COSIM_MESH_TIMEOUT", "").strip()
+    if env:
+        try:
+            value = float(env)
+        except ValueError:
+            value = float("nan")
+        if not (math.isfinite(value) and value > 0):
+            raise GeometryError(
+                f"BONE_COSIM_MESH_TIMEOUT={env!r} must be a positive number of seconds"
+            )
+        return value
+    return MESH_TIMEOUT_S.get(size, max(MESH_TIMEOUT_S.values()))
+
+
 def generate_msh(
-    variant: str, size: str, path: str | Path, p: FemurParameters | None = None
+    variant: str,
+    size: str,
+    path: str | Path,
+    p: FemurParameters | None = None,
+    *,
+    timeout: float | None = None,
 ) -> Path:
     """Generate the femur mesh with gmsh and write it to ``path`` (gmsh 4.1, binary).
+
+    gmsh runs in a child process with a time limit: for some parameter combinations
+    (a degenerate strip of bone, e.g. cortices as thick as half the neck) its mesher
+    never finishes and cannot be interrupted; then the child is stopped and a
+    GeometryError names the parameters. Ctrl-C stops the child too.
 
     Parameters
     ----------
@@ -603,14 +640,79 @@ def generate_msh(
         Output ``.msh`` file.
     p
         Anatomical parameters (defaults of :class:`FemurParameters`).
+    timeout
+        Seconds (default :func:`mesh_timeout` of ``size``).
     """
-    import gmsh
+    import dataclasses
+    import json
+    import os
+    import subprocess
+    import sys
 
     if variant not in ZONES:
         raise GeometryError(f"variant must be 'hf' or 'fp', got {variant!r}")
     if size not in SIZE_H:
         raise GeometryError(f"size must be one of {tuple(SIZE_H)}, got {size!r}")
     p = p or FemurParameters()
+    limit = mesh_timeout(size) if timeout is None else float(timeout)
+    path = Path(path)
+    args = json.dumps(
+        {"variant": variant, "size": size, "path": str(path), "p": dataclasses.asdict(p)}
+    )
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(p_ for p_ in sys.path if p_)
+    code = "import sys; from mechanics.femur import _mesh_child; _mesh_child(sys.argv[1])"
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", code, args],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=limit,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        changed = {
+            f.name: getattr(p, f.name)
+            for f in dataclasses.fields(p)
+            if getattr(p, f.name) != f.default
+        }
+        raise GeometryError(
+            f"gmsh did not finish meshing the femur ({variant}, {size}) in {limit:g} s "
+            f"and was stopped: the parameters probably make a degenerate strip of bone "
+            f"(changed from the defaults: {changed or 'none'}); change them, or set "
+            "BONE_COSIM_MESH_TIMEOUT=SECONDS on a very slow machine"
+        ) from None
+    if proc.returncode == _CHILD_GEOMETRY_ERROR:
+        raise GeometryError(proc.stderr.strip().splitlines()[-1])
+    if proc.returncode != 0:
+        tail = "\n".join(proc.stderr.strip().splitlines()[-5:])
+        raise GeometryError(
+            f"meshing the femur ({variant}, {size}) failed (exit status {proc.returncode}):"
+            f"\n{tail}"
+        )
+    return path
+
+
+def _mesh_child(args: str) -> None:
+    """The meshing process of :func:`generate_msh`: mesh, write, exit."""
+    import json
+    import sys
+
+    a = json.loads(args)
+    try:
+        _generate_msh_here(a["variant"], a["size"], a["path"], FemurParameters(**a["p"]))
+    except GeometryError as exc:
+        print(str(exc).replace("\n", " "), file=sys.stderr)
+        sys.exit(_CHILD_GEOMETRY_ERROR)
+
+
+def _generate_msh_here(
+    variant: str, size: str, path: str | Path, p: FemurParameters
+) -> Path:
+    """:func:`generate_msh` in this process (no time limit: gmsh may not return)."""
+    import gmsh
+
     h = SIZE_H[size]
     path = Path(path)
     was_init = gmsh.isInitialized()
@@ -622,6 +724,13 @@ def generate_msh(
         gmsh.option.setNumber("Geometry.OCCUnionUnify", 0)
         gmsh.model.add(f"femur_{variant}_{size}")
         groups = _build_occ(variant, p, h)
+        for name in ZONES[variant]:
+            if not groups.get(name):
+                raise GeometryError(
+                    f"the femur ({variant}) has no bone in {name}, the zone where the "
+                    "read-out compares the femurs: the parameters move that place out of "
+                    "the bone (e.g. a neck too short or too wide for the calcar zone)"
+                )
         for name in (*REGION_NAMES, *ZONES[variant]):
             if groups.get(name):
                 gmsh.model.addPhysicalGroup(2, groups[name], name=name)

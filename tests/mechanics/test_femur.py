@@ -350,3 +350,37 @@ except BrokenPipeError:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
     assert out.stdout.strip() == "alive"
+
+
+def test_meshing_that_does_not_finish_is_stopped_with_an_error_naming_the_parameters(
+    monkeypatch,
+):
+    """gmsh runs in a child process with a time limit: for some valid parameter sets
+    (end_cortex 5, neck_width 12.6, head_diameter 25) its mesher never returns and
+    ignores Ctrl-C. A limit too short for any mesh shows the stop here, in a second."""
+    from mechanics.errors import GeometryError
+
+    pytest.importorskip("gmsh")
+    monkeypatch.setenv("BONE_COSIM_MESH_TIMEOUT", "0.05")
+    p = FemurParameters(end_cortex=3.0)
+    with pytest.raises(GeometryError, match=r"did not finish meshing the femur \(hf, coarse\)"):
+        femur.build_femur("hf", "coarse", p)
+    with pytest.raises(GeometryError, match=r"changed from the defaults: \{'end_cortex': 3.0\}"):
+        femur.build_femur("hf", "coarse", p)
+    monkeypatch.setenv("BONE_COSIM_MESH_TIMEOUT", "soon")
+    with pytest.raises(GeometryError, match="BONE_COSIM_MESH_TIMEOUT='soon' must be a positive"):
+        femur.build_femur("hf", "coarse", p)
+    monkeypatch.delenv("BONE_COSIM_MESH_TIMEOUT")
+    assert femur.mesh_timeout("coarse") == femur.MESH_TIMEOUT_S["coarse"]
+
+
+def test_a_femur_whose_parameters_leave_a_zone_without_bone_is_refused():
+    """A wide, short neck at 150 degrees moves the calcar zone out of the bone; the mesh
+    used to come out without zone3 (and the run wrote a zones.csv without it)."""
+    from mechanics.errors import GeometryError
+
+    pytest.importorskip("gmsh")
+    p = FemurParameters(head_diameter=60.0, neck_width=56.0, femoral_offset=25.0,
+                        neck_shaft_angle=150.0, implant_head_diameter=60.0)  # fmt: skip
+    with pytest.raises(GeometryError, match="the femur \\(hf\\) has no bone in zone3"):
+        load_geometry(GeometryConfig(variant="hf", size="coarse", femur=p))
