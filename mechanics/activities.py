@@ -56,6 +56,7 @@ from typing import Literal
 
 import numpy as np
 
+from .config import check_field_types
 from .errors import MechanicsError
 from .loadset import (
     CLASSIC_CASES,
@@ -177,6 +178,7 @@ class LoadConfig:
     tension_ratio: float = 1.5
 
     def __post_init__(self) -> None:
+        check_field_types(self, LoadCurveError)
         if self.kind not in KINDS:
             raise LoadCurveError(f"LoadConfig.kind must be one of {KINDS}, got {self.kind!r}")
         for name in ("angle_deg", "constant_force", "growth_ramp_force", "growth_step"):
@@ -231,6 +233,12 @@ class LoadConfig:
         v = self.contact_half_angle
         if not (isinstance(v, int | float) and math.isfinite(v) and 0.0 < v <= 90.0):
             raise LoadCurveError(f"LoadConfig.contact_half_angle must be in (0, 90] deg, got {v!r}")
+        for i, c in enumerate(self.cases):
+            if not isinstance(c, LoadCase):
+                raise LoadCurveError(
+                    f"LoadConfig.cases[{i}] must be a LoadCase (mechanics.loadset.LoadCase), "
+                    f"got {c!r}"
+                )
         if self.cases and self.daily_set != "custom":
             raise LoadCurveError(
                 f"LoadConfig.cases are given but daily_set = {self.daily_set!r}: set "

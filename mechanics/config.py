@@ -8,8 +8,12 @@ Units: mm, N, MPa; densities in kg/m^3 (only the ratio rho / rho_ref enters).
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import math
+import numbers
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -21,6 +25,80 @@ BONE_REGIONS = ("cortical", "spongy", "bone")
 
 #: Quadrature orders of ``MechanicsConfig.intorder``: scikit-fem's triangle rules.
 INTORDER_RANGE = (2, 19)
+
+
+_HINTS: dict[type, dict[str, typing.Any]] = {}
+
+
+def _type_problem(value: typing.Any, hint: typing.Any) -> str | None:
+    """What is wrong with ``value`` for the annotation ``hint`` (None: fine or not checked)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        probs = [_type_problem(value, a) for a in args if a is not type(None)]
+        return None if any(p is None for p in probs) else probs[0]
+    if origin is Literal:
+        return None  # each class checks its choices with its own message
+    if hint is float:
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+        return None if ok else "must be a number"
+    if hint is int:
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+        return None if ok else "must be a whole number"
+    if hint is bool:
+        return None if isinstance(value, bool) or type(value).__name__ == "bool_" else (
+            "must be true or false"
+        )
+    if hint is str:
+        return None if isinstance(value, str) else "must be a string"
+    if origin in (dict, typing.Mapping) or hint is dict:
+        import collections.abc
+
+        return None if isinstance(value, collections.abc.Mapping) else "must be a table (dict)"
+    if origin is tuple:
+        if not isinstance(value, tuple | list):
+            return "must be a list"
+        item = args[0] if len(args) == 2 and args[1] is Ellipsis else None
+        for i, v in enumerate(value):
+            import collections.abc
+
+            if isinstance(v, collections.abc.Mapping) and dataclasses.is_dataclass(item):
+                continue  # a table the class turns into its item type (or refuses)
+            prob = None if item is None else _type_problem(v, item)
+            if prob:
+                return f"[{i}] {prob}"
+        return None
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return None if isinstance(value, hint) else f"must be a {hint.__name__}"
+    return None
+
+
+def check_field_types(obj: typing.Any, error: type[Exception] = ConfigError) -> None:
+    """Refuse a field of the dataclass ``obj`` whose value is not of its annotated type.
+
+    Numbers for ``float`` (not booleans), whole numbers for ``int``, booleans for
+    ``bool``, strings, tables for ``dict``, lists for ``tuple[X, ...]`` (their items
+    checked), instances for dataclass-typed fields, ``None`` where the annotation allows
+    it; other annotations are left to the class. ``error(message)`` names the field:
+    ``NewtonConfig.max_iter must be a whole number, got 2.5``.
+    """
+    cls = type(obj)
+    hints = _HINTS.get(cls)
+    if hints is None:
+        try:
+            hints = typing.get_type_hints(cls)
+        except (NameError, TypeError):  # pragma: no cover - an unresolvable annotation
+            hints = {}
+        _HINTS[cls] = hints
+    for f in dataclasses.fields(obj):
+        if f.name not in hints:
+            continue
+        value = getattr(obj, f.name)
+        prob = _type_problem(value, hints[f.name])
+        if prob:
+            sep = "" if prob.startswith("[") else " "
+            raise error(f"{cls.__name__}.{f.name}{sep}{prob}, got {value!r}")
 
 
 def _check_positive(owner: str, name: str, value: float, *, allow_zero: bool = False) -> None:
@@ -69,6 +147,7 @@ class NeoHookeanBone:
     rho_ref: float = 800.0
 
     def __post_init__(self) -> None:
+        check_field_types(self, MaterialError)
         _check_positive("NeoHookeanBone", "lam", self.lam, allow_zero=True)
         _check_positive("NeoHookeanBone", "mu", self.mu)
         _check_positive("NeoHookeanBone", "n", self.n, allow_zero=True)
@@ -91,6 +170,7 @@ class SaintVenantKirchhoff(_YoungPoisson):
     nu: float
 
     def __post_init__(self) -> None:
+        check_field_types(self, MaterialError)
         _check_positive("SaintVenantKirchhoff", "E", self.E)
         if not (math.isfinite(self.nu) and 0.0 <= self.nu < 0.5):
             raise MaterialError(f"SaintVenantKirchhoff.nu must be in [0, 0.5), got {self.nu!r}")
@@ -174,6 +254,7 @@ class NewtonConfig:
     factorization: Literal["auto", "cholmod", "superlu"] = "auto"
 
     def __post_init__(self) -> None:
+        check_field_types(self, ConfigError)
         for name in ("rtol", "atol", "inc_rtol", "inc_atol"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
@@ -230,6 +311,7 @@ class SidePlate(_YoungPoisson):
     y_max: float = 1.0e4
 
     def __post_init__(self) -> None:
+        check_field_types(self, ConfigError)
         for name in ("thickness", "E"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0.0):
@@ -291,6 +373,7 @@ class MechanicsConfig:
     side_plate: SidePlate | None = None
 
     def __post_init__(self) -> None:
+        check_field_types(self, ConfigError)
         if self.side_plate is not None and not isinstance(self.side_plate, SidePlate):
             raise ConfigError(
                 "MechanicsConfig.side_plate must be a SidePlate or None, got "

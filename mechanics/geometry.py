@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Literal
 
 from .anatomy import FemurParameters
+from .config import check_field_types
 from .errors import GeometryError
 from .mesh import TaggedMesh
 
@@ -77,6 +78,7 @@ class GeometryConfig:
     femur: FemurParameters = field(default_factory=FemurParameters)
 
     def __post_init__(self) -> None:
+        check_field_types(self, GeometryError)
         if self.variant not in VARIANTS:
             raise GeometryError(
                 f"GeometryConfig.variant must be one of {VARIANTS}, got {self.variant!r}"

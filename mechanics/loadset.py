@@ -53,6 +53,7 @@ from typing import Literal
 import numpy as np
 import skfem
 
+from .config import check_field_types
 from .errors import BoundaryError, ConfigError
 from .failure import check_tension_ratio
 
@@ -94,6 +95,7 @@ class LoadCase:
     cycles: float = 1.0
 
     def __post_init__(self) -> None:
+        check_field_types(self, ConfigError)
         for f in ("joint_force", "joint_angle", "abductor_force", "abductor_angle", "cycles"):
             v = getattr(self, f)
             if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v)):

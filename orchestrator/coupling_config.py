@@ -14,6 +14,8 @@ from typing import Any
 
 import numpy as np
 
+from mechanics.config import check_field_types
+
 from .convergence import ConvergenceMeasure
 
 SCHEMES = ("gauss_seidel", "jacobi")
@@ -61,6 +63,7 @@ class TimeConfig:
     t_start: float = 0.0
 
     def __post_init__(self) -> None:
+        check_field_types(self, CouplingConfigError)
         object.__setattr__(self, "output_times", tuple(float(x) for x in self.output_times))
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise CouplingConfigError(f"time dt={self.dt!r} must be > 0")
@@ -233,6 +236,7 @@ class CouplingConfig:
     krylov_max: int = 20
 
     def __post_init__(self) -> None:
+        check_field_types(self, CouplingConfigError)
         _choice("coupling initial_jacobian", self.initial_jacobian, INITIAL_JACOBIANS)
         _choice("coupling step_control", self.step_control, STEP_CONTROLS)
         if not (

@@ -30,6 +30,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from mechanics.config import check_field_types
+
 #: Consecutive iterations without decrease after which a Newton run counts as failed
 #: (with ``MonolithicConfig.continuation``: the continuation takes over).
 STALL = 3
@@ -77,6 +79,7 @@ class MonolithicConfig:
     continuation: bool = True
 
     def __post_init__(self) -> None:
+        check_field_types(self, MonolithicConfigError)
         if not (self.tol > 0):
             raise MonolithicConfigError(f"monolithic tol={self.tol!r} must be > 0")
         if self.max_iter < 1:

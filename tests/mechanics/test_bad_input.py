@@ -174,3 +174,24 @@ def test_missing_required_tag_in_validate():
 def test_bad_displacement_shape(solver):
     with pytest.raises(ValueError, match="u must have shape"):
         solver.psi_nodal(np.zeros(3))
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: NewtonConfig(max_iter=2.5), "NewtonConfig.max_iter must be a whole number, got 2.5"),  # noqa: E501
+        (lambda: NewtonConfig(forcing=None), "NewtonConfig.forcing must be a number, got None"),
+        (lambda: MechanicsConfig(thickness="15"), "MechanicsConfig.thickness must be a number"),
+        (lambda: MechanicsConfig(intorder=2.5), "MechanicsConfig.intorder must be a whole number"),
+        (lambda: MechanicsConfig(intorder=100), r"intorder must be in \[2, 19\]"),
+        (lambda: MechanicsConfig(supports=["fixed"]), "supports must be a table"),
+        (lambda: MechanicsConfig(newton={"rtol": 1e-8}), "newton must be a NewtonConfig"),
+        (lambda: NeoHookeanBone(lam="1", mu=1.0), "NeoHookeanBone.lam must be a number"),
+        (lambda: NeoHookeanBone(lam=1.0, mu=True), "NeoHookeanBone.mu must be a number, got True"),
+        (lambda: SaintVenantKirchhoff(E=1.0, nu="0.3"), "SaintVenantKirchhoff.nu must be a number"),
+    ],
+)
+def test_a_value_of_the_wrong_type_is_refused_naming_the_field(make, match):
+    """Before: a TypeError or AttributeError from inside the class or from the solver."""
+    with pytest.raises(ValueError, match=match):
+        make()

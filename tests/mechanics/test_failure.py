@@ -105,7 +105,7 @@ def test_bad_failure_settings_are_refused_with_one_line():
     assert LoadConfig(kind="daily").measure == "energy"
     assert LoadConfig(kind="daily", measure="failure", tension_ratio=2).tension_ratio == 2
     for bad in (0.5, float("nan"), 20.0, True, "1.5"):
-        with pytest.raises(LoadCurveError, match=r"tension_ratio must be in \[1, 10\]"):
+        with pytest.raises(LoadCurveError, match=r"tension_ratio must be (in \[1, 10\]|a number)"):
             LoadConfig(kind="daily", measure="failure", tension_ratio=bad)
         with pytest.raises(ConfigError, match=r"tension_ratio must be"):
             check_tension_ratio(bad)

@@ -92,7 +92,7 @@ def test_exact_jacobian_products_use_no_new_factorization(solver):
         ({"krylov_tol": 0.0}, "krylov_tol=0.0 must be a number in"),
         ({"krylov_tol": 1.5}, "krylov_tol=1.5"),
         ({"krylov_max": 0}, "krylov_max=0 must be an integer >= 1"),
-        ({"krylov_max": 2.5}, "krylov_max=2.5"),
+        ({"krylov_max": 2.5}, "krylov_max must be a whole number, got 2.5"),
     ],
 )
 def test_bad_exact_jacobian_settings_are_refused(kw, match):
