@@ -27,6 +27,7 @@ residuals raise :class:`DivergenceError`. Everything is recorded per step in a
 
 from __future__ import annotations
 
+import math
 import time as _time
 import warnings
 from collections.abc import Callable, Mapping
@@ -296,6 +297,11 @@ def run_coupled(
     t = float(grid[0])
     controlled = coupling.mode == "loose" and coupling.step_control == "doubling"
     h_ctrl = time.dt
+    if controlled and master_state and "loose.h_next" in master_state:
+        # the step controller's next step: a resumed run goes on with the same steps
+        h_ctrl = float(np.asarray(master_state["loose.h_next"]))
+        if not (math.isfinite(h_ctrl) and h_ctrl > 0):
+            raise CouplingConfigError(f"master state loose.h_next = {h_ctrl!r} is not a step")
     if controlled and coupling.min_macro_step is None:
         # the explicit staggering resolves the fastest density relaxation: after a load
         # jump far below dt/64 (example 2 at t = 0.1: about 1e-4)
@@ -346,6 +352,8 @@ def run_coupled(
             rec.retries += retries
             rec.discards = discards + rec.discards
             rec.master_state = master.get_state()
+            if controlled:
+                rec.master_state["loose.h_next"] = np.array(h_ctrl, dtype=float)
             rec.time_in = dict(timer.acc)
             rec.wall_time = _time.perf_counter() - t_wall
             if rec.status == "max_iterations":

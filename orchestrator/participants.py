@@ -87,6 +87,27 @@ class Participant(Protocol):
     def terminate(self) -> None: ...  # noqa: D102
 
 
+#: FMU calls under way in this thread's process (see :func:`in_fmu_call`), and a function
+#: called when the last one returns (``set_after_fmu_call``)
+_IN_FMU_CALL = [0]
+_AFTER_FMU_CALL: list[Callable[[], None] | None] = [None]
+
+
+def in_fmu_call() -> bool:
+    """True while an FMU participant's call runs (the FMU's Python code may be running).
+
+    A signal handler that would raise must not do it there: the exception would go up
+    through the FMU's own code, which pythonfmu turns into fmi2Fatal. It can defer, and
+    act in the function given to :func:`set_after_fmu_call`.
+    """
+    return _IN_FMU_CALL[0] > 0
+
+
+def set_after_fmu_call(fn: Callable[[], None] | None) -> None:
+    """Call ``fn()`` each time an FMU call returns (None: nothing)."""
+    _AFTER_FMU_CALL[0] = fn
+
+
 def _density(rho0: Any, n: int | None, who: str) -> np.ndarray:
     """A participant's initial density as a finite, positive (n,) array (n None: any length)."""
     try:
@@ -571,12 +592,17 @@ class FMUParticipant:
     def _call(self, fname: str, *args: Any, **kwargs: Any) -> Any:
         from fmpy.fmi1 import FMICallException
 
+        _IN_FMU_CALL[0] += 1
         try:
             return getattr(self.fmu, fname)(*args, **kwargs)
         except FMICallException as exc:
             if fname == "doStep" and exc.status == 2:
                 raise StepDiscarded(f"FMU {self.name}: doStep discarded ({exc})") from exc
             raise FMUCallError(f"FMU {self.name}: {fname} failed: {exc}") from exc
+        finally:
+            _IN_FMU_CALL[0] -= 1
+            if _IN_FMU_CALL[0] == 0 and _AFTER_FMU_CALL[0] is not None:
+                _AFTER_FMU_CALL[0]()
 
     def _set_parameters(self, parameters: Mapping[str, Any]) -> None:
         byname = self._byname

@@ -130,6 +130,47 @@ class Scenario:
     coupling: CouplingConfig = field(default_factory=CouplingConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
+    def _check_material_regions(self) -> None:
+        """Refuse a material for a region none of the scenario's meshes has.
+
+        Such a value would change nothing (``mechanics.materials.cortical.mu`` on a
+        homogeneous femur, whose bone is the one region ``bone``), or names no region at
+        all (a typo).
+        """
+        from mechanics.config import default_materials
+
+        defaults = default_materials()
+        for region in self.mechanics.materials:
+            if region not in defaults:
+                raise ConfigError(
+                    f"mechanics.materials.{region}: no such region (the regions: "
+                    f"{', '.join(defaults)})"
+                )
+        if self.geometry.mesh_file:
+            return  # the regions are those of the user's mesh
+        here = {"bone"} if self.geometry.homogeneous else {"cortical", "spongy"}
+        if "fp" in self.variants:
+            here |= {"stem", "head"}
+
+        def law(m):  # the law's own constants (bone: n and rho_ref come from [biology])
+            return (type(m), getattr(m, "lam", None), getattr(m, "mu", None),
+                    getattr(m, "E", None), getattr(m, "nu", None))  # fmt: skip
+
+        for region, mat in self.mechanics.materials.items():
+            if region not in here and law(mat) != law(defaults[region]):
+                why = (
+                    "geometry.homogeneous = true: the bone is the one region 'bone'"
+                    if region in ("cortical", "spongy")
+                    else "geometry.homogeneous = false: the bone is 'cortical' and 'spongy'"
+                    if region == "bone"
+                    else "only the femur with prosthesis (variant 'fp') has an implant"
+                )
+                raise ConfigError(
+                    f"mechanics.materials.{region} is changed, but the femurs of this "
+                    f"scenario have no region {region!r} ({why}); their regions: "
+                    f"{', '.join(sorted(here))}"
+                )
+
     def __post_init__(self) -> None:
         if self.study not in ("growth", "activities"):
             raise ConfigError(f"study: {self.study!r} is not one of 'growth', 'activities'")
@@ -140,6 +181,21 @@ class Scenario:
                 raise ConfigError(f"variants: {v!r} is not one of 'hf', 'fp'")
         if len(set(self.variants)) != len(self.variants):
             raise ConfigError(f"variants: {list(self.variants)} lists a femur twice")
+        if self.study == "activities":
+            if not self.activities:
+                raise ConfigError(
+                    f"activities: at least one of {', '.join(ACTIVITIES)} is needed"
+                )
+            if len(set(self.activities)) != len(self.activities):
+                raise ConfigError(
+                    f"activities: {list(self.activities)} lists an activity twice"
+                )
+        if self.geometry.mesh_file and len(self.variants) > 1:
+            raise ConfigError(
+                f"geometry.mesh_file gives one mesh, but variants = {list(self.variants)}: "
+                "both femurs would run on it; set variants to the one femur it is "
+                "(e.g. --set 'variants=[\"hf\"]')"
+            )
         if self.study == "activities" and self.loads.kind == "daily":
             raise ConfigError(
                 "loads.kind = 'daily' (a daily load set) needs study = 'growth'; an "
@@ -161,6 +217,7 @@ class Scenario:
         for a in self.activities:
             if a not in ACTIVITIES:
                 raise ConfigError(f"activities: {a!r} is not one of {', '.join(ACTIVITIES)}")
+        self._check_material_regions()
         for region, mat in self.mechanics.materials.items():
             if isinstance(mat, NeoHookeanBone) and (
                 mat.n != self.biology.n or mat.rho_ref != self.biology.rho_ref
@@ -279,19 +336,52 @@ def load_scenario(
     """
     if isinstance(source, Mapping):
         data, origin = dict(source), "mapping"
+        base = Path.cwd()
     else:
         data, origin = _read_source(source)
+        base = Path(str(source)).parent if origin == str(source) else Path.cwd()
     data = _deep_copy(data)
+    _absolute_input_paths(data, base)
     paths = []
     for text in overrides:
         path, value = parse_override(text)
         apply_override(data, path, value)
         paths.append(path)
+    _absolute_input_paths(data, Path.cwd())
     _fit_output_times(data, paths)
     try:
         return scenario_from_mapping(data)
     except ConfigError as exc:
         raise ConfigError(f"scenario {origin}: {exc}") from exc
+
+
+#: Scenario keys naming input files: ``(table, key)``.
+INPUT_FILE_KEYS = (("loads", "csv_file"), ("geometry", "mesh_file"))
+
+
+def _absolute_input_paths(data: dict[str, Any], base: Path) -> None:
+    """Make the relative input file paths of ``data`` absolute, from ``base``.
+
+    A scenario file's paths are relative to its own folder, a ``--set`` value's to the
+    current directory; the run's stored ``scenario.toml`` then names the same files from
+    wherever it is resumed.
+    """
+    for table, key in INPUT_FILE_KEYS:
+        sect = data.get(table)
+        if isinstance(sect, dict) and isinstance(sect.get(key), str) and sect[key]:
+            p = Path(sect[key]).expanduser()
+            if not p.is_absolute():
+                sect[key] = str((base / p).absolute())
+
+
+def input_files(scenario: Scenario) -> dict[str, str]:
+    """``{"loads.csv_file": path, ...}``: the input files the scenario names."""
+    out = {}
+    for table, key in INPUT_FILE_KEYS:
+        value = getattr(getattr(scenario, table), key, None)
+        if value:
+            out[f"{table}.{key}"] = str(value)
+    return out
 
 
 def _fit_output_times(data: dict[str, Any], paths: list[list[str]]) -> None:

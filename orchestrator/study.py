@@ -300,9 +300,15 @@ def run_study(
         make_output_dir(out)
     except OutputDirError as exc:
         raise StudyError(str(exc)) from None
-    atomic_write_text(out / "scenario.toml", scenario_to_toml(scenario))
+    text = scenario_to_toml(scenario)
+    atomic_write_text(out / "scenario.toml", text)
     atomic_write_json(
-        out / "run.json", {"in_process": bool(in_process), "fmi_version": fmi_version}
+        out / "run.json",
+        {
+            "in_process": bool(in_process),
+            "fmi_version": fmi_version,
+            "inputs": _input_fingerprint(text, scenario),
+        },
     )
     run = _Run(
         scenario,
@@ -316,6 +322,21 @@ def run_study(
         fail_unit=fail_unit,
     )
     return _execute(run)
+
+
+def _input_fingerprint(scenario_text: str, scenario: Any) -> dict[str, str]:
+    """SHA-256 of the stored scenario and of each input file it names (``missing``: none)."""
+    import hashlib
+
+    from .scenario import input_files
+
+    prints = {"scenario.toml": hashlib.sha256(scenario_text.encode()).hexdigest()}
+    for key, path in input_files(scenario).items():
+        try:
+            prints[f"{key} ({path})"] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
+        except OSError:
+            prints[f"{key} ({path})"] = "missing"
+    return prints
 
 
 def resume_study(
@@ -343,9 +364,24 @@ def resume_study(
     jobs = _check_jobs(jobs)
     out = Path(out_dir)
     _check_out(out, resume=True)
-    scenario = load_scenario(out / "scenario.toml")
+    from .scenario import ConfigError
+
+    try:
+        scenario = load_scenario(out / "scenario.toml")
+    except (ConfigError, ValueError) as exc:
+        raise StudyError(f"--resume {out}: {exc}") from None
     _check_kernels(scenario)
     opts = json.loads((out / "run.json").read_text()) if (out / "run.json").is_file() else {}
+    if "inputs" in opts:
+        now = _input_fingerprint((out / "scenario.toml").read_text(), scenario)
+        changed = [k for k in opts["inputs"] if opts["inputs"][k] != now.get(k)]
+        changed += [k for k in now if k not in opts["inputs"]]
+        if changed:
+            raise StudyError(
+                f"--resume {out}: {', '.join(sorted(set(changed)))} changed since the run "
+                "started; a resumed run continues with the inputs it started with: put "
+                "them back, or start a new run"
+            )
     run = _Run(
         scenario,
         out,

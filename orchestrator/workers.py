@@ -46,12 +46,32 @@ class _Stop(BaseException):
 
 
 _STOPPING = False
+_STOP_PENDING = False
 
 
 def _on_sigterm(signum, frame) -> None:  # pragma: no cover - runs in the worker
-    global _STOPPING
-    if not _STOPPING:
-        _STOPPING = True
+    """Stop the worker; inside an FMU call, as soon as the call returns.
+
+    Raised inside the call, the exception would go up through the FMU's Python code,
+    which pythonfmu reports as fmi2Fatal ("[FATAL] Fatal py exception", and the instance
+    unusable) before the worker stops.
+    """
+    global _STOPPING, _STOP_PENDING
+    from .participants import in_fmu_call
+
+    if _STOPPING:
+        return
+    if in_fmu_call():
+        _STOP_PENDING = True
+        return
+    _STOPPING = True
+    raise _Stop()
+
+
+def _stop_if_pending() -> None:  # pragma: no cover - runs in the worker
+    global _STOPPING, _STOP_PENDING
+    if _STOP_PENDING and not _STOPPING:
+        _STOP_PENDING, _STOPPING = False, True
         raise _Stop()
 
 
@@ -223,6 +243,9 @@ def _worker_main(
     """A worker process: run the units the parent sends, one at a time, until told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     signal.signal(signal.SIGTERM, _on_sigterm)
+    from .participants import set_after_fmu_call
+
+    set_after_fmu_call(_stop_if_pending)
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
     unit = "worker"
     try:

@@ -97,10 +97,21 @@ def test_one_material_field_override_keeps_the_other_materials():
 
 
 def test_dotted_material_override_merges_into_the_table():
-    sc = load_scenario("example2", ["mechanics.materials.cortical.mu=6000"])
+    sc = load_scenario("example2", ["mechanics.materials.bone.mu=6000"])
     mats = sc.mechanics.materials
-    assert mats["cortical"] == NeoHookeanBone(lam=CORTICAL.lam, mu=6000.0, n=2.0, rho_ref=800.0)
+    assert mats["bone"] == NeoHookeanBone(lam=CORTICAL.lam, mu=6000.0, n=2.0, rho_ref=800.0)
     assert mats["spongy"] == SPONGY and mats["stem"] == TI6AL4V  # the others keep theirs
+    sc = load_scenario(
+        "example2", ["geometry.homogeneous=false", "mechanics.materials.cortical.mu=6000"]
+    )
+    assert sc.mechanics.materials["cortical"].mu == 6000.0
+    # a region the femurs do not have: it would change nothing
+    with pytest.raises(ConfigError, match=r"materials\.cortical is changed, but the femurs"):
+        load_scenario("example2", ["mechanics.materials.cortical.mu=6000"])
+    with pytest.raises(ConfigError, match=r"only the femur with prosthesis"):
+        load_scenario("example2", ["variants=['hf']", "mechanics.materials.stem.E=2e5"])
+    with pytest.raises(ConfigError, match=r"materials\.Stem: no such region"):
+        load_scenario("example2", ["mechanics.materials.Stem={E=1.0, nu=0.3}"])
     sc = load_scenario("example2", ["mechanics.materials.stem.E=417000.0", "biology.n=1.5"])
     assert sc.mechanics.materials["stem"] == SaintVenantKirchhoff(E=417000.0, nu=TI6AL4V.nu)
     assert sc.mechanics.materials["bone"].n == 1.5  # carried from [biology] as before
@@ -113,8 +124,8 @@ def test_dotted_material_override_merges_into_the_table():
         ConfigError, match=r"mechanics: bone region 'bone' needs a NeoHookeanBone material"
     ):
         load_scenario("example2", ["mechanics.materials.bone={E=1000.0, nu=0.3}"])
-    with pytest.raises(ConfigError, match=r"mechanics\.materials\.cortical.*NeoHookeanBone\.mu"):
-        load_scenario("example2", ["mechanics.materials.cortical.mu=-1"])
+    with pytest.raises(ConfigError, match=r"mechanics\.materials\.bone.*NeoHookeanBone\.mu"):
+        load_scenario("example2", ["mechanics.materials.bone.mu=-1"])
 
 
 @pytest.mark.parametrize(
@@ -163,7 +174,7 @@ def _documented_overrides() -> list[str]:
 
 def test_every_documented_override_is_accepted():
     found = _documented_overrides()
-    assert {"time.t_end=2", "geometry.size=medium", "mechanics.materials.cortical.mu=6000"} <= set(
+    assert {"time.t_end=2", "geometry.size=medium", "mechanics.materials.bone.mu=6000"} <= set(
         found
     )
     for item in found:

@@ -168,10 +168,16 @@ def _run(args: argparse.Namespace) -> int:
     out = None
     try:
         if args.resume is not None:
-            if args.scenario is not None or args.overrides or args.in_process or args.fmi_version:
+            if (
+                args.scenario is not None
+                or args.overrides
+                or args.in_process
+                or args.fmi_version
+                or args.out
+            ):
                 raise CLIError(
                     "--resume DIR continues the run stored in DIR: do not give a scenario, "
-                    "--set, --in-process or --fmi-version with it"
+                    "--set, --in-process, --fmi-version or --out with it"
                 )
             out = Path(args.resume)
             summary = resume_study(out, progress=bar, jobs=args.jobs)
@@ -194,6 +200,17 @@ def _run(args: argparse.Namespace) -> int:
                 jobs=args.jobs,
                 fmi_version=args.fmi_version or 2,
             )
+        bar.close()
+        if scenario.output.figures and not args.no_figures:
+            from orchestrator.plots import make_figures
+            from orchestrator.results import atomic_write_json
+
+            try:
+                figs = make_figures(out)
+            except (ConfigError, ValueError) as exc:
+                raise CLIError(f"the run is complete, its figures failed: {exc}") from exc
+            summary["figures"] = [str(p.relative_to(out)) for p in figs]
+            atomic_write_json(out / "summary.json", summary)
     except StudyError as exc:
         raise CLIError(str(exc)) from exc
     except KeyboardInterrupt:
@@ -203,13 +220,6 @@ def _run(args: argparse.Namespace) -> int:
         return 130
     finally:
         bar.close()
-    if scenario.output.figures and not args.no_figures:
-        from orchestrator.plots import make_figures
-        from orchestrator.results import atomic_write_json
-
-        figs = make_figures(out)
-        summary["figures"] = [str(p.relative_to(out)) for p in figs]
-        atomic_write_json(out / "summary.json", summary)
     if not args.quiet:
         print(f"results in {out} (run time {summary['run_time_s']:.1f} s)")
         print(f"mechanics kernels: {summary.get('kernels', 'unknown')}")

@@ -122,3 +122,34 @@ def test_loose_coupling_runs_the_shipped_scenario_through_the_load_jump(tmp_path
     # after the jump the accepted steps stay below the bound at rest (the stimulus is
     # above psi* there, which lowers the bound, and the error estimate limits them too)
     assert max(hs[2:]) < summary["loose_stability"]["step_at_rest"]
+
+
+def test_a_resumed_controlled_loose_run_takes_the_same_steps(tmp_path):
+    """The step controller's next step is part of the master's checkpointed state: a run
+    stopped after a few steps and resumed takes the uninterrupted run's steps (before: the
+    resume started again at dt, 138 steps against 117 to t = 1, 3e-4 off in psi)."""
+    from orchestrator.results import read_csv
+    from orchestrator.scenario import load_scenario
+    from orchestrator.study import InjectedFailure, resume_study, run_study
+
+    sets = [
+        'coupling.mode="loose"',
+        "time.t_end=0.3",
+        "time.output_times=[0.3]",
+        'variants=["hf"]',
+        "output.vtu=false",
+        "output.figures=false",
+        "output.checkpoint_interval=0",
+    ]
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run_study(load_scenario("example2", sets), whole, in_process=True, jobs=1)
+    with pytest.raises(InjectedFailure):
+        run_study(load_scenario("example2", sets), part, in_process=True, jobs=1, fail_after=2)
+    resume_study(part, jobs=1)
+    a, b = read_csv(whole / "coupling.csv"), read_csv(part / "coupling.csv")
+    assert len(a) == len(b) > 8
+    for ra, rb in zip(a, b, strict=True):
+        assert float(ra["H"]) == pytest.approx(float(rb["H"]), rel=1e-9)
+    za, zb = read_csv(whole / "zones.csv"), read_csv(part / "zones.csv")
+    for ra, rb in zip(za, zb, strict=True):
+        assert float(ra["rho"]) == pytest.approx(float(rb["rho"]), rel=1e-8)

@@ -409,3 +409,78 @@ def test_without_the_paraview_series_the_fmus_write_no_result_files(tmp_path):
     for gone in ("vtu", "hf.pvd", "fmu_results"):
         assert not (out / gone).exists(), gone
     assert s["landmarks"]["hf"]["medial_cortex"] > 0.0
+
+
+# --------------------------------------------------------------------------- inputs of a resume
+def test_a_resume_uses_the_inputs_the_run_started_with_or_refuses(tmp_path, capsys, monkeypatch):
+    """A CSV load curve named relative to its scenario file is stored as an absolute path
+    (a resume from another directory used to read another file there, silently, or fail
+    with a traceback); a changed scenario.toml or CSV is refused in one line."""
+    from orchestrator.scenario import load_scenario
+
+    scen = tmp_path / "scen"
+    scen.mkdir()
+    (scen / "load.csv").write_text("time,F\n0.0,0\n0.1,350\n10.0,600\n")
+    text = (
+        'name = "csv"\nstudy = "growth"\nvariants = ["hf"]\n'
+        '[geometry]\nhomogeneous = true\n[mechanics]\nthickness = 15.0\n'
+        '[biology]\nn = 2.0\nm = 3.0\nrho_ref = 800.0\npsi_ref = 0.01\n'
+        '[loads]\nkind = "csv"\ncsv_file = "load.csv"\n'
+        '[time]\nt_end = 0.1\ndt = 0.05\n'
+    )
+    (scen / "csv.toml").write_text(text)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "load.csv").write_text("time,F\n0.0,0\n0.1,700\n10.0,1200\n")
+    monkeypatch.chdir(elsewhere)  # the scenario's own folder decides, not the current one
+    sc = load_scenario(scen / "csv.toml")
+    assert sc.loads.csv_file == str(scen / "load.csv")
+    out = tmp_path / "run"
+    code, err = _cli([str(scen / "csv.toml"), "--out", str(out), "--in-process", "-q",
+                      "--no-figures"], capsys)  # fmt: skip
+    assert code == 0, err
+    assert str(scen / "load.csv") in (out / "scenario.toml").read_text()
+    code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+    assert code == 0, err  # unchanged inputs: the (finished) run resumes
+    (scen / "load.csv").write_text("time,F\n0.0,0\n0.1,700\n10.0,1200\n")
+    code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+    assert code == 2
+    _one_error_line(err, "loads.csv_file", "changed since the run started")
+    (scen / "load.csv").write_text("time,F\n0.0,0\n0.1,350\n10.0,600\n")
+    stored = (out / "scenario.toml").read_text()
+    (out / "scenario.toml").write_text(stored.replace("c = 1000000.0", "c = 2000000.0"))
+    code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+    assert code == 2
+    _one_error_line(err, "scenario.toml changed since the run started")
+    (out / "scenario.toml").write_text(stored + "garbage [[[\n")
+    code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+    assert code == 2
+    _one_error_line(err, "not valid TOML")
+    code, err = _cli(["--resume", str(out), "--out", str(tmp_path / "x")], capsys)
+    assert code == 2
+    _one_error_line(err, "--out")
+
+
+def test_duplicate_or_no_activities_and_one_mesh_for_two_femurs_are_refused(tmp_path, capsys):
+    for args, words in (
+        (["example1", "--set", 'activities=["walking", "walking"]'], ("lists an activity twice",)),
+        (["example1", "--set", "activities=[]"], ("at least one of walking",)),
+        (["--set", 'geometry.mesh_file="femur.msh"'], ("gives one mesh", "variants")),
+    ):
+        code, err = _cli([*args, "--out", str(tmp_path / "r"), "-q"], capsys)
+        assert code == 2
+        _one_error_line(err, *words)
+        assert not (tmp_path / "r").exists()
+
+
+def test_ctrl_c_while_the_figures_are_drawn_is_the_interrupted_line(tmp_path, capsys, monkeypatch):
+    import orchestrator.plots
+
+    def interrupted(out):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(orchestrator.plots, "make_figures", interrupted)
+    out = tmp_path / "run"
+    code, err = _cli(["--out", str(out), *QUICK], capsys)
+    assert code == 130 and "Traceback" not in err
+    assert err == f"bone-cosim run: interrupted; every finished step is kept, continue with: bone-cosim run --resume {out}"  # noqa: E501
