@@ -297,8 +297,10 @@ def test_killed_run_resumes_to_the_same_result(example2, tmp_path):
     assert len(read_csv(out / "coupling.csv")) == 2  # no step lost, none repeated
 
 
-def test_interrupted_run_says_so_and_resumes_to_the_same_result(example2, tmp_path):
-    """Ctrl-C (SIGINT) after one step: the run finishes the step it is in, exits with code
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupted_run_says_so_and_resumes_to_the_same_result(example2, tmp_path, sig):
+    """Ctrl-C (SIGINT) or SIGTERM (a batch system's stop) after one step: the run
+    finishes the step it is in, exits with code
     130 and one line saying every finished step is kept and how to continue, and
     ``--resume`` gives the uninterrupted run's result.
 
@@ -317,7 +319,7 @@ def test_interrupted_run_says_so_and_resumes_to_the_same_result(example2, tmp_pa
     _kill_when(
         cmd,
         lambda: coupling.is_file() and len(read_csv(coupling)) >= 1,
-        sig=signal.SIGINT,
+        sig=sig,
         done=done,
     )
     assert done["returncode"] == 130, done
