@@ -56,6 +56,7 @@ from .participants import (
     Participant,
     StepDiscarded,
     StepFailedError,
+    check_bone_constants,
 )
 
 __all__ = [
@@ -163,6 +164,8 @@ def _checked_start(mechanics, biology, rho0, psi0, zone_weights):
             f"'psi' (its outputs: {sorted(m_out)}) and the biology 'rho' (its outputs: "
             f"{sorted(b_out)}); are they swapped?"
         )
+    if hasattr(mechanics, "solver") and hasattr(biology, "params"):
+        check_bone_constants(mechanics.solver, biology.params)
     psi_now = np.asarray(m_out["psi"], dtype=float)
     n = psi_now.size
     try:

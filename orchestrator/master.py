@@ -22,6 +22,7 @@ from .coupling_config import CouplingConfig, CouplingConfigError
 from .participants import (
     DivergenceError,
     Participant,
+    StepDiscarded,
 )
 
 
@@ -111,6 +112,21 @@ class _Timer:
 def _bounds_vec(p: Participant, fld: str, n: int) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = getattr(p, "bounds", {}).get(fld, (-np.inf, np.inf))
     return np.full(n, float(lo)), np.full(n, float(hi))
+
+
+def _finite_output(out: Mapping[str, Any], name: str, who: Any, t: float, H: float) -> np.ndarray:
+    """A participant's output field, refused (the step discarded) where it is not finite.
+
+    The other participant would refuse it too, but its message would blame itself.
+    """
+    x = np.asarray(out[name], dtype=float)
+    bad = np.flatnonzero(~np.isfinite(x))
+    if bad.size:
+        raise StepDiscarded(
+            f"{getattr(who, 'name', type(who).__name__)}: output {name}[{bad[0]}] = "
+            f"{float(x[bad[0]])!r} is not finite ({bad.size} nodes) at t={t + H:g}"
+        )
+    return x
 
 
 class _Master:
@@ -293,7 +309,7 @@ class _Master:
         timer.call(m, m.do_step, t, H)
         out = timer.call(m, m.get_outputs)
         self._last_mech_out = out
-        return np.asarray(out["psi"], dtype=float)
+        return _finite_output(out, "psi", m, t, H)
 
     def _bio(self, timer: _Timer, t: float, H: float, psi: np.ndarray) -> np.ndarray:
         b = self.bio
@@ -303,7 +319,7 @@ class _Master:
         timer.call(b, b.set_inputs, {"psi": psi})
         timer.call(b, b.do_step, t, H)
         out = timer.call(b, b.get_outputs)
-        return np.asarray(out["rho"], dtype=float)
+        return _finite_output(out, "rho", b, t, H)
 
     def _scale(self, x: np.ndarray) -> np.ndarray:
         """Per-field scaling: max |x| of each field (1 where zero)."""

@@ -163,6 +163,9 @@ class MonolithicSolver:
             residual = residual or biology.residual
             residual_jacobian = residual_jacobian or biology.residual_jacobian
             step = step or biology.step
+        from .participants import check_bone_constants
+
+        check_bone_constants(solver, params)
         self.solver = solver
         self.params = params
         self.load = load

@@ -22,6 +22,7 @@ FMU participant (fmpy).
 from __future__ import annotations
 
 import ctypes
+import math
 import re
 import weakref
 from collections.abc import Callable, Mapping
@@ -106,6 +107,54 @@ def in_fmu_call() -> bool:
 def set_after_fmu_call(fn: Callable[[], None] | None) -> None:
     """Call ``fn()`` each time an FMU call returns (None: nothing)."""
     _AFTER_FMU_CALL[0] = fn
+
+
+def _checked_load(load: Callable[[float], Any], t: float, who: str) -> tuple[float, float]:
+    """``load(t)`` as ``(force_N, angle_deg)``, finite; ParticipantConfigError otherwise.
+
+    A bad load is the caller's mistake, not a step to retry with half the size.
+    """
+    value = load(t)
+    try:
+        force, angle = value
+        force, angle = float(force), float(angle)
+    except (TypeError, ValueError):
+        raise ParticipantConfigError(
+            f"{who}: load(t) must return (force_N, angle_deg), got {value!r} at t={t:g}"
+        ) from None
+    if not (math.isfinite(force) and math.isfinite(angle)):
+        raise ParticipantConfigError(
+            f"{who}: load(t={t:g}) = ({force!r}, {angle!r}) is not finite"
+        )
+    return force, angle
+
+
+def check_bone_constants(solver: Any, params: Any) -> None:
+    """Refuse a mechanics whose bone law has another ``n`` or ``rho_ref`` than the biology.
+
+    The two meet in the coupled equations (the stiffness ``(rho/rho*)^n``, the stimulus
+    ``(rho/rho*)^(n-m) psi_neo``); the scenario carries them from ``[biology]`` into every
+    bone material, but solvers and parameters built from Python can differ silently.
+    ``solver`` needs ``config.materials`` and ``tmesh.regions`` (a ``MechanicsSolver``), and
+    ``params`` ``n`` and ``rho_ref``; anything else is not checked.
+    """
+    from mechanics.config import BONE_REGIONS
+
+    mats = getattr(getattr(solver, "config", None), "materials", None)
+    regions = getattr(getattr(solver, "tmesh", None), "regions", None)
+    n, rho_ref = getattr(params, "n", None), getattr(params, "rho_ref", None)
+    if mats is None or regions is None or n is None or rho_ref is None:
+        return
+    for region in regions:
+        mat = mats.get(region)
+        if region in BONE_REGIONS and mat is not None and hasattr(mat, "rho_ref"):
+            if mat.n != n or mat.rho_ref != rho_ref:
+                raise ParticipantConfigError(
+                    f"the mechanics' bone region {region!r} has n = {mat.n!r}, rho_ref = "
+                    f"{mat.rho_ref!r}, the biology n = {n!r}, rho_ref = {rho_ref!r}: the "
+                    "coupled model needs the same (NeoHookeanBone(..., n=, rho_ref=) as in "
+                    "BiologyParams)"
+                )
 
 
 def _density(rho0: Any, n: int | None, who: str) -> np.ndarray:
@@ -227,7 +276,7 @@ class MechanicsParticipant:
         if self.load_set is not None:
             self._step_load_set(t, H)
             return
-        force, angle = self.load(t + H)
+        force, angle = _checked_load(self.load, t + H, self.name)
         try:
             sol = self.state.step(self.rho, force, angle)
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:

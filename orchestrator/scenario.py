@@ -172,6 +172,16 @@ class Scenario:
                 )
 
     def __post_init__(self) -> None:
+        if (
+            not isinstance(self.name, str)
+            or not self.name.strip()
+            or self.name in (".", "..")
+            or any(c in self.name for c in "/\\\0")
+        ):
+            raise ConfigError(
+                f"name: {self.name!r} must be a plain folder name (the run goes to "
+                "results/<name> without --out): no '/', not empty, not '.' or '..'"
+            )
         if self.study not in ("growth", "activities"):
             raise ConfigError(f"study: {self.study!r} is not one of 'growth', 'activities'")
         if not self.variants:

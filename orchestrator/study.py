@@ -287,8 +287,6 @@ def run_study(
     dict
         The summary (also written to ``summary.json``).
     """
-    from .scenario import scenario_to_toml
-
     jobs = _check_jobs(jobs)
     fmi_version = _check_fmi_version(fmi_version, in_process)
     out = Path(out_dir)
@@ -300,6 +298,48 @@ def run_study(
         make_output_dir(out)
     except OutputDirError as exc:
         raise StudyError(str(exc)) from None
+    with _run_lock(out):
+        return _start(scenario, out, in_process, fmi_version, progress, fail_after, jobs, fail_unit)
+
+
+def _run_lock(out: Path):
+    """Hold ``out/.lock`` (an exclusive ``flock``) while a run or a resume writes ``out``.
+
+    A second ``bone-cosim run --resume`` of a directory whose run is still going would
+    write the same files beside it; it gets a StudyError naming the process instead.
+    """
+    import contextlib
+    import fcntl
+    import os
+
+    @contextlib.contextmanager
+    def held():
+        f = open(out / ".lock", "a+")  # noqa: SIM115 - held for the block, closed below
+        try:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                f.seek(0)
+                who = f.read().strip() or "another process"
+                raise StudyError(
+                    f"{out} is in use by another bone-cosim run ({who}): wait until it "
+                    "ends, or stop it, before running or resuming it"
+                ) from None
+            f.seek(0)
+            f.truncate()
+            f.write(f"pid {os.getpid()}\n")
+            f.flush()
+            yield
+        finally:
+            f.close()  # releases the lock
+
+    return held()
+
+
+def _start(scenario, out, in_process, fmi_version, progress, fail_after, jobs, fail_unit):
+    """The part of :func:`run_study` after the output directory is made and locked."""
+    from .scenario import scenario_to_toml
+
     text = scenario_to_toml(scenario)
     atomic_write_text(out / "scenario.toml", text)
     atomic_write_json(
@@ -357,14 +397,18 @@ def resume_study(
     dict
         The summary of the whole run.
     """
-    import json
-
-    from .scenario import load_scenario
-
     jobs = _check_jobs(jobs)
     out = Path(out_dir)
     _check_out(out, resume=True)
-    from .scenario import ConfigError
+    with _run_lock(out):
+        return _resume(out, progress, fail_after, jobs, fail_unit)
+
+
+def _resume(out, progress, fail_after, jobs, fail_unit) -> dict:
+    """The part of :func:`resume_study` after the output directory is locked."""
+    import json
+
+    from .scenario import ConfigError, load_scenario
 
     try:
         scenario = load_scenario(out / "scenario.toml")

@@ -188,3 +188,9 @@ def test_a_missing_required_key_is_named(tmp_path):
         load_scenario(p)
     with pytest.raises(ConfigError, match=r"missing required key 'time\.t_end'"):
         load_scenario("example2", ["time={dt=0.1}"])
+
+
+@pytest.mark.parametrize("name", ["../../escaped", "", ".", "a/b"])
+def test_a_name_that_is_no_plain_folder_name_is_refused(name):
+    with pytest.raises(ConfigError, match="must be a plain folder name"):
+        load_scenario("example2", [f'name="{name}"'])

@@ -318,3 +318,37 @@ def test_a_bad_start_is_refused_before_the_first_step(solver):
     with pytest.raises(ParticipantConfigError, match=r"biology: rho0\[2\] = nan"):
         run(bio_rho=np.r_[RHO_REF, RHO_REF, np.nan, np.full(n - 3, RHO_REF)])
     assert run().times[-1] == pytest.approx(0.1)  # the good start runs
+
+
+def test_mismatched_bone_constants_and_bad_loads_are_refused_naming_them(solver):
+    from orchestrator.participants import ParticipantConfigError, StepFailedError
+
+    n = solver.n_coupling
+    rho = np.full(n, RHO_REF)
+    other = biology.BiologyParams(c=1e5, n=3.0, m=4.0, rho_ref=1000.0)
+    t = TimeConfig(t_end=0.1, dt=0.1)
+    with pytest.raises(ParticipantConfigError, match="bone region 'bone' has n = 2.0"):
+        run_coupled(MechanicsParticipant(solver, load, rho), BiologyParticipant(other, rho),
+                    t, CouplingConfig(), rho0=rho)  # fmt: skip
+    with pytest.raises(ParticipantConfigError, match="the biology n = 3.0, rho_ref = 1000.0"):
+        MonolithicSolver(solver, other, load, rho)
+
+    def run(load_fn):
+        mech = MechanicsParticipant(solver, load_fn, rho)
+        return run_coupled(mech, BiologyParticipant(PARAMS, rho), t, CouplingConfig(), rho0=rho)
+
+    # at once, not after six halvings of the step
+    with pytest.raises(ParticipantConfigError, match=r"load\(t=0.1\) = \(nan, -90.0\)"):
+        run(lambda t: (float("nan"), -90.0))
+    with pytest.raises(ParticipantConfigError, match=r"must return \(force_N, angle_deg\)"):
+        run(lambda t: 100.0)
+
+    class NanMechanics(MechanicsParticipant):
+        def get_outputs(self):
+            out = dict(super().get_outputs())
+            out["psi"] = np.full(n, np.nan)
+            return out
+
+    with pytest.raises(StepFailedError, match=r"mechanics: output psi\[0\] = nan is not finite"):
+        run_coupled(NanMechanics(solver, load, rho), BiologyParticipant(PARAMS, rho), t,
+                    CouplingConfig(), rho0=rho, psi0=np.zeros(n))  # fmt: skip

@@ -484,3 +484,17 @@ def test_ctrl_c_while_the_figures_are_drawn_is_the_interrupted_line(tmp_path, ca
     code, err = _cli(["--out", str(out), *QUICK], capsys)
     assert code == 130 and "Traceback" not in err
     assert err == f"bone-cosim run: interrupted; every finished step is kept, continue with: bone-cosim run --resume {out}"  # noqa: E501
+
+
+def test_a_directory_a_run_is_writing_cannot_be_resumed_beside_it(tmp_path, capsys):
+    from orchestrator.study import _run_lock
+
+    out = tmp_path / "run"
+    code, err = _cli(["--out", str(out), *QUICK, "--no-figures"], capsys)
+    assert code == 0, err
+    with _run_lock(out):  # as the run still going holds it
+        code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+        assert code == 2
+        _one_error_line(err, f"{out} is in use by another bone-cosim run (pid {os.getpid()})")
+    code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
+    assert code == 0, err  # released when the run ends
