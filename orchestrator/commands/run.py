@@ -122,6 +122,20 @@ def _short(ev) -> str:
     return s
 
 
+def _jacobian_note(cfg) -> None:
+    """One line when the scenario's local initial Jacobian does not act (Jacobi, biology first)."""
+    if cfg.mode == "iterative" and cfg.initial_jacobian == "local" and (
+        cfg.scheme != "gauss_seidel" or cfg.order != "mechanics_first"
+    ):
+        print(
+            "bone-cosim run: note: coupling.initial_jacobian = 'local' acts only with "
+            "scheme = 'gauss_seidel' and order = 'mechanics_first'; this run's "
+            f"{cfg.acceleration} goes without it (on example 2 Jacobi and the biology first "
+            "diverge in the first step: docs/coupling.md)",
+            file=sys.stderr,
+        )
+
+
 def _loose_note(scenario) -> None:
     """One line on the loose staggering's stability bound (docs/coupling.md)."""
     from orchestrator.stability import loose_stability_report
@@ -214,6 +228,8 @@ def _run_study(args: argparse.Namespace) -> int:
             out = Path(args.out) if args.out else Path("results") / scenario.name
             if scenario.coupling.mode == "loose" and not args.quiet:
                 _loose_note(scenario)
+            if not args.quiet:
+                _jacobian_note(scenario.coupling)
             summary = run_study(
                 scenario,
                 out,

@@ -498,3 +498,15 @@ def test_a_directory_a_run_is_writing_cannot_be_resumed_beside_it(tmp_path, caps
         _one_error_line(err, f"{out} is in use by another bone-cosim run (pid {os.getpid()})")
     code, err = _cli(["--resume", str(out), "-q", "--no-figures"], capsys)
     assert code == 0, err  # released when the run ends
+
+
+def test_a_local_jacobian_that_does_not_act_is_said(capsys, tmp_path):
+    """Example 2's local initial Jacobian acts only with Gauss-Seidel, mechanics first;
+    with Jacobi it was dropped without a word."""
+    from orchestrator.commands.run import _jacobian_note
+    from orchestrator.coupling import CouplingConfig
+
+    _jacobian_note(CouplingConfig(initial_jacobian="local", scheme="jacobi"))
+    assert "initial_jacobian = 'local' acts only with" in capsys.readouterr().err
+    _jacobian_note(CouplingConfig(initial_jacobian="local"))
+    assert capsys.readouterr().err == ""
