@@ -26,13 +26,15 @@ post-processing.
 
 from __future__ import annotations
 
+import numbers
+
 import numpy as np
 import scipy.sparse as sp
 import skfem
 
 from .ckernels import ElementKernels, KernelUnavailable
 from .config import MechanicsConfig, NeoHookeanBone, SaintVenantKirchhoff
-from .errors import BoundaryError, ConfigError, DensityError, MaterialError
+from .errors import BoundaryError, ConfigError, DensityError, MaterialError, MeshError
 from .materials import Response, neo_hookean, neo_hookean_stress, saint_venant_kirchhoff
 from .mesh import BONE_REGIONS, TaggedMesh
 from .newton import INADMISSIBLE_STRETCH, NONFINITE_STRESS, StepFailure
@@ -130,6 +132,15 @@ class ElasticityAssembly:
     def __init__(
         self, tmesh: TaggedMesh, config: MechanicsConfig, *, layout_only: bool = False
     ) -> None:
+        if not isinstance(tmesh, TaggedMesh):
+            raise MeshError(
+                f"the solver needs a mechanics.mesh.TaggedMesh (mesh with regions, boundaries "
+                f"and zones), got {type(tmesh).__name__}"
+            )
+        if not isinstance(config, MechanicsConfig):
+            raise ConfigError(
+                f"the solver needs a mechanics.config.MechanicsConfig, got {type(config).__name__}"
+            )
         self.tmesh, self.config = tmesh, config
         self._check_model(tmesh, config)
         self.mesh = tmesh.mesh
@@ -763,6 +774,12 @@ class ElasticityAssembly:
     # ------------------------------------------------------------------ hooks
     def external_force(self, load: float, angle_deg: float = -90.0) -> np.ndarray:
         """Consistent nodal forces (n_dofs,) of a total force ``load`` (N) at ``angle_deg``."""
+        values = []
+        for name, v in (("load", load), ("angle_deg", angle_deg)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Real | np.ndarray) or np.ndim(v):
+                raise ConfigError(f"{name} must be one number, got {v!r}")
+            values.append(float(v))
+        load, angle_deg = values
         if not (np.isfinite(load) and np.isfinite(angle_deg)):
             raise ValueError(f"load and angle must be finite, got {load!r}, {angle_deg!r}")
         last = self._f_ext_last

@@ -87,6 +87,8 @@ def read_mesh(
     """
     import meshio
 
+    if not isinstance(path, str | Path):
+        raise MeshFileError(f"read_mesh needs a file path, got {type(path).__name__}")
     path = Path(path)
     if not path.is_file():
         what = "is not a file" if path.exists() else "does not exist"
@@ -198,10 +200,21 @@ def write_mesh(tmesh: TaggedMesh, path: str | Path) -> None:
 
     Regions and zones become 2D physical groups (zone elements are written once
     more per zone, as gmsh does for overlapping groups), boundaries 1D groups.
-    :func:`read_mesh` reads the file back to the same tags.
+    :func:`read_mesh` reads the file back to the same tags (an empty zone has no elements
+    to write and is not read back). ``path`` must end in ``.msh`` and its folder exist;
+    otherwise MeshFileError.
     """
     import meshio
 
+    if not isinstance(tmesh, TaggedMesh):
+        raise MeshFileError(f"write_mesh needs a TaggedMesh, got {type(tmesh).__name__}")
+    path = Path(path)
+    if path.suffix.lower() != ".msh":
+        raise MeshFileError(
+            f"write_mesh writes gmsh .msh files: {str(path)!r} has another extension"
+        )
+    if not path.parent.is_dir():
+        raise MeshFileError(f"write_mesh: the folder of {str(path)!r} does not exist")
     mesh = tmesh.mesh
     pts = np.column_stack([mesh.p.T, np.zeros(mesh.p.shape[1])])
     cells, phys, field_data = [], [], {}
@@ -231,4 +244,7 @@ def write_mesh(tmesh: TaggedMesh, path: str | Path) -> None:
         cell_data={"gmsh:physical": phys, "gmsh:geometrical": [p.copy() for p in phys]},
         field_data=field_data,
     )
-    meshio.write(Path(path), out, file_format="gmsh22", binary=False)
+    try:
+        meshio.write(path, out, file_format="gmsh22", binary=False)
+    except OSError as exc:
+        raise MeshFileError(f"write_mesh: cannot write {str(path)!r} ({exc.strerror})") from None

@@ -17,7 +17,7 @@ import numpy as np
 
 from .assembly import ElasticityAssembly
 from .config import MechanicsConfig
-from .errors import NewtonConvergenceError
+from .errors import ConfigError, NewtonConvergenceError
 from .linalg import FactorCache
 from .mesh import TaggedMesh
 from .newton import NewtonResult, StepFailure, newton_solve
@@ -142,6 +142,10 @@ class MechanicsSolver(DensitySensitivity, SolutionOutputs, ElasticityAssembly):
             raise ValueError(f"linear_solver={linear_solver!r} is not one of {LINEAR_SOLVERS}")
         self.linear_solver = linear_solver
         config = MechanicsConfig() if config is None else config
+        if not isinstance(config, MechanicsConfig):
+            raise ConfigError(
+                f"the solver needs a mechanics.config.MechanicsConfig, got {type(config).__name__}"
+            )
         self.factor_cache = (
             None
             if linear_solver == "plain"

@@ -195,3 +195,20 @@ def test_a_value_of_the_wrong_type_is_refused_naming_the_field(make, match):
     """Before: a TypeError or AttributeError from inside the class or from the solver."""
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_the_solver_names_a_wrong_mesh_config_or_load():
+    """Before: 'bool' object is not callable, AttributeError, numpy's ambiguous truth value."""
+    from mechanics.errors import MeshError
+
+    tm = shapes.rectangle(4.0, 1.0, 4, 2)
+    with pytest.raises(MeshError, match="needs a mechanics.mesh.TaggedMesh"):
+        MechanicsSolver(tm.mesh, MechanicsConfig())
+    with pytest.raises(ConfigError, match="needs a mechanics.config.MechanicsConfig"):
+        MechanicsSolver(tm, {"thickness": 15.0})
+    s = MechanicsSolver(tm, MechanicsConfig())
+    for load, angle, word in ((np.array([200.0, 3.0]), -90.0, "load"), ("200", -90.0, "load"),
+                              (100.0, None, "angle_deg")):  # fmt: skip
+        with pytest.raises(ConfigError, match=f"{word} must be one number"):
+            s.solve(None, load, angle)
+    assert s.solve(None, np.float64(100.0)).newton.converged  # numpy scalars are numbers

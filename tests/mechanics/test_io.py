@@ -141,3 +141,18 @@ def test_write_read_roundtrip(tmp_path):
         assert set(a) == set(b)
         for k in a:
             np.testing.assert_array_equal(np.sort(a[k]), np.sort(b[k]))
+
+
+def test_write_mesh_and_read_mesh_name_a_bad_path_or_object(tmp_path):
+    from mechanics import shapes
+    from mechanics.errors import MeshFileError
+
+    tm = shapes.rectangle(2.0, 1.0, 2, 1)
+    with pytest.raises(MeshFileError, match="the folder of .* does not exist"):
+        write_mesh(tm, tmp_path / "nodir" / "x.msh")
+    with pytest.raises(MeshFileError, match="writes gmsh .msh files"):
+        write_mesh(tm, tmp_path / "out.vtk")  # was: a gmsh file under a .vtk name
+    with pytest.raises(MeshFileError, match="needs a TaggedMesh"):
+        write_mesh("foo", tmp_path / "x.msh")
+    with pytest.raises(MeshFileError, match="needs a file path"):
+        read_mesh(None)
