@@ -206,7 +206,14 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean tolDef, fmi2Real tol
     fmi2Real start, fmi2Boolean stopDef, fmi2Real stop)
 {
     SHIM(c)
-    if (stopDef && !(isfinite(stop) && (!isfinite(start) || stop >= start))) {
+    if (!isfinite(start)) {
+        /* refused here: pythonfmu's wrapper would keep it as the last successful time */
+        char msg[128];
+        snprintf(msg, sizeof msg, "fmi2SetupExperiment: start time %.17g must be finite", start);
+        host_log(s, fmi2Error, msg);
+        return fmi2Error;
+    }
+    if (stopDef && !(isfinite(stop) && stop >= start)) {
         char msg[256];
         snprintf(msg, sizeof msg,
             "fmi2SetupExperiment: stop time %.17g must be finite and not before the start time %.17g",
