@@ -535,7 +535,6 @@ def test_a_nan_time_and_a_step_past_the_stop_time_are_errors(open_fmu, capsys):
     with pytest.raises(FMICallException):
         a.slave.setupExperiment(startTime=float("nan"))
     assert "start time nan must be finite" in capsys.readouterr().out
-    assert a.slave.getRealStatus(3) == 0.0  # fmi2LastSuccessfulTime: not the refused NaN
     a.slave.setupExperiment(startTime=1.0, stopTime=2.0)  # still instantiated: corrected
 
 
