@@ -324,6 +324,37 @@ class ElasticityAssembly:
             fixed.append(_component_dofs(d, comps))
         self.fixed_dofs = np.unique(np.concatenate(fixed)).astype(np.int64)
         self.free_dofs = np.setdiff1d(np.arange(self.n_dofs), self.fixed_dofs).astype(np.int64)
+        self._check_rigid_motion()
+
+    def _check_rigid_motion(self) -> None:
+        """Refuse supports that leave a rigid-body motion free (no equilibrium to find).
+
+        The rigid motions of the plane, ``u = (a - c y, b + c x)``, evaluated at the fixed
+        dofs (x at even, y at odd dofs) must have rank 3: else Newton would only fail on a
+        singular tangent, reported as an inadmissible state after every halving.
+        """
+        xy = self.basis.doflocs[:, self.fixed_dofs]
+        comp = self.fixed_dofs % 2
+        c = xy.mean(axis=1, keepdims=True)
+        d = xy - c
+        scale = max(float(np.abs(d).max()), 1e-300)
+        modes = np.column_stack(
+            [comp == 0, comp == 1, np.where(comp == 0, -d[1], d[0]) / scale]
+        ).astype(float)
+        s = np.linalg.svd(modes, compute_uv=False) if modes.shape[0] else np.zeros(1)
+        if s.size < 3 or s[-1] <= 1e-9 * s[0]:
+            free = []
+            if not np.any(comp == 0):
+                free.append("translation in x")
+            if not np.any(comp == 1):
+                free.append("translation in y")
+            if not free:
+                free.append("a rotation")
+            raise BoundaryError(
+                f"the supports {dict(self.config.supports)} leave {' and '.join(free)} free: "
+                "no equilibrium under a load; support both components somewhere, and a "
+                "second point or a line against the rotation"
+            )
 
     def _setup_kernels(self, lam: np.ndarray, mu: np.ndarray, is_svk: np.ndarray) -> None:
         """The compiled kernels (:mod:`mechanics.ckernels`); numpy only when chosen."""

@@ -212,3 +212,14 @@ def test_the_solver_names_a_wrong_mesh_config_or_load():
         with pytest.raises(ConfigError, match=f"{word} must be one number"):
             s.solve(None, load, angle)
     assert s.solve(None, np.float64(100.0)).newton.converged  # numpy scalars are numbers
+
+
+def test_supports_that_leave_a_rigid_motion_free_are_named():
+    """Before: 'failed after 8 step halvings ... inadmissible state: J <= 0'."""
+    tm = shapes.rectangle(4.0, 1.0, 4, 2)
+    with pytest.raises(BoundaryError, match="leave translation in y free"):
+        MechanicsSolver(tm, MechanicsConfig(supports={"fixed": "x"}))
+    with pytest.raises(BoundaryError, match="leave translation in x free"):
+        MechanicsSolver(tm, MechanicsConfig(supports={"fixed": "y"}))
+    # rollers on two sides hold every rigid motion: accepted
+    MechanicsSolver(tm, MechanicsConfig(supports={"left": "x", "bottom": "y"}))
