@@ -487,6 +487,14 @@ class ElasticityAssembly:
             g = skfem.LinearForm(lambda v, w: v).assemble(fb)  # int phi_s ds
             self.load_length = float(g.sum())
             self._load_shape = g / self.load_length  # sums to 1
+            nodes = np.flatnonzero(g != 0.0)
+            held = np.zeros(self.n_dofs, dtype=bool)
+            held[self.fixed_dofs] = True
+            if nodes.size and held[2 * nodes].all() and held[2 * nodes + 1].all():
+                raise BoundaryError(
+                    f"the load boundary {lb!r} is held in both directions by the supports "
+                    f"{dict(config.supports)}: a load there moves nothing"
+                )
 
     # ------------------------------------------------------------------ checks
     def check_density(self, rho: np.ndarray | None) -> np.ndarray:

@@ -223,3 +223,6 @@ def test_supports_that_leave_a_rigid_motion_free_are_named():
         MechanicsSolver(tm, MechanicsConfig(supports={"fixed": "y"}))
     # rollers on two sides hold every rigid motion: accepted
     MechanicsSolver(tm, MechanicsConfig(supports={"left": "x", "bottom": "y"}))
+    # a load where every dof is held moved nothing and "converged" at u = 0
+    with pytest.raises(BoundaryError, match="load boundary 'fixed' is held in both directions"):
+        MechanicsSolver(tm, MechanicsConfig(load_boundary="fixed"))
