@@ -49,7 +49,13 @@ def as_nodal(
     BiologyInputError
         Wrong shape, non-finite, non-positive or negative entries (names the index).
     """
-    arr = np.asarray(value, dtype=float)
+    raw = np.asarray(value)
+    if raw.dtype.kind not in "biuf":
+        # complex values would lose their imaginary part, strings would be parsed
+        raise BiologyInputError(
+            f"{name} must be real numbers, got an array of {raw.dtype} ({raw.dtype.kind!r})"
+        )
+    arr = np.asarray(raw, dtype=float)
     if arr.ndim != 1:
         raise BiologyInputError(f"{name} must be a 1-D nodal array, got shape {arr.shape}")
     if n is not None and arr.shape[0] != n:
@@ -80,7 +86,7 @@ def check_inputs(
 
 def check_step_size(H: object) -> float:
     """Validate a step size ``H >= 0`` (finite real)."""
-    if isinstance(H, bool):
+    if isinstance(H, bool | str | bytes):
         raise BiologyInputError(f"H = {H!r} is not a real number")
     try:
         h = float(H)  # type: ignore[arg-type]

@@ -350,3 +350,19 @@ def test_local_newton_converges_in_few_iterations_for_any_exponent(m, integrator
     assert res.converged and res.iterations <= 10
     r = residual(res.rho, rho_k, psi, H, p, form="natural")
     assert np.all(np.abs(r) <= 1e-13 * (2000.0 + H * p.c * (psi + p.psi_ref)))
+
+
+def test_complex_or_text_inputs_are_refused_not_coerced():
+    """Before: a complex density lost its imaginary part (numpy warned only), H = "0.05" ran."""
+    import biology
+    from biology.params import BiologyInputError
+
+    p = biology.BiologyParams()
+    rho, psi = np.full(4, 800.0), np.full(4, 0.01)
+    with pytest.raises(BiologyInputError, match="rho_k must be real numbers"):
+        biology.step(rho.astype(complex), psi, 0.05, p)
+    with pytest.raises(BiologyInputError, match="psi must be real numbers"):
+        biology.step(rho, np.array(["0.01"] * 4), 0.05, p)
+    with pytest.raises(BiologyInputError, match="H = '0.05' is not a real number"):
+        biology.step(rho, psi, "0.05", p)
+    assert biology.step(list(rho), list(psi), 0.05, p).converged  # lists of numbers are fine
