@@ -402,6 +402,12 @@ class BiologyParticipant:
         self._drho_dpsi: np.ndarray | None = None
         lo = float(getattr(params, "rho_min", 0.0))
         hi = float(getattr(params, "rho_max", np.inf))
+        bad = np.flatnonzero((self.rho_k < lo) | (self.rho_k > hi))
+        if bad.size:  # as Biology.fmu refuses its start density
+            raise ParticipantConfigError(
+                f"{name}: rho0[{bad[0]}] = {float(self.rho_k[bad[0]])!r} is outside "
+                f"[rho_min, rho_max] = [{lo!r}, {hi!r}] ({bad.size} nodes)"
+            )
         self.bounds = {"rho": (lo, hi)}
 
     def set_inputs(self, values: Mapping[str, np.ndarray]) -> None:  # noqa: D102

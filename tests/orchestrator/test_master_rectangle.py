@@ -317,6 +317,8 @@ def test_a_bad_start_is_refused_before_the_first_step(solver):
         run(mech_rho=np.full(n + 1, RHO_REF))
     with pytest.raises(ParticipantConfigError, match=r"biology: rho0\[2\] = nan"):
         run(bio_rho=np.r_[RHO_REF, RHO_REF, np.nan, np.full(n - 3, RHO_REF)])
+    with pytest.raises(ParticipantConfigError, match=r"biology: rho0\[0\] = 5000.0 is outside"):
+        run(rho0=np.full(n, 5000.0), mech_rho=np.full(n, 5000.0), bio_rho=np.full(n, 5000.0))
     assert run().times[-1] == pytest.approx(0.1)  # the good start runs
 
 
