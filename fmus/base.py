@@ -721,7 +721,11 @@ class VectorCore:
         idx = self._checked_vrs(vrs, len(self._str_specs), "String", self._str_vr0)
         if self.mode not in (INSTANTIATED, INITIALIZATION):
             raise FmuError(f"parameters cannot be set in {self.mode} mode")
-        vals = [str(v) for v in values]
+        values = list(values)
+        for i, v in zip(idx.tolist(), values, strict=False):
+            if v is None:  # a NULL fmi2String / fmi3String (the wrappers pass None)
+                raise FmuError(f"{self._str_specs[i].name}: the value is a NULL string")
+        vals = [v.decode("utf-8") if isinstance(v, bytes) else str(v) for v in values]
         if len(vals) != idx.size:
             raise FmuError(f"{idx.size} value references but {len(vals)} values")
         for i, v in zip(idx.tolist(), vals, strict=True):

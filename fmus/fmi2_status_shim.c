@@ -166,6 +166,25 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
         free(s);
         return NULL;
     }
+    if (!instanceName) {
+        host_log(s, fmi2Error, "instanceName is NULL");
+        free(s);
+        return NULL;
+    }
+    /* the folder checked, and handed on as the file:/// URI pythonfmu's wrapper reads (it
+     * strips file:// and turns %20 into a space, nothing else) */
+    char dir[4096], msg[8400], uri[8192];
+    if (!shim_resource_dir(fmuResourceLocation, 1, dir, sizeof dir, msg, sizeof msg)) {
+        host_log(s, fmi2Error, msg);
+        free(s);
+        return NULL;
+    }
+    size_t k = (size_t)snprintf(uri, sizeof uri, "file://");
+    for (const char* q = dir; *q && k + 4 < sizeof uri; ++q) {
+        if (*q == ' ') { memcpy(uri + k, "%20", 3); k += 3; }
+        else uri[k++] = *q;
+    }
+    uri[k] = 0;
     if (!load_inner()) {
         host_log(s, fmi2Error, g_error);
         free(s);
@@ -175,7 +194,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     s->mine.logger = shim_logger;
     s->mine.componentEnvironment = s;
     g_pending = s;
-    s->inner = p_fmi2Instantiate(instanceName, fmuType, fmuGUID, fmuResourceLocation,
+    s->inner = p_fmi2Instantiate(instanceName, fmuType, fmuGUID, uri,
         &s->mine, visible, fmi2True);
     g_pending = NULL;
     if (!s->inner) {
@@ -421,7 +440,7 @@ static void forget_state(const void* st)
 fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate* st)
 {
     SHIM(c)
-    if (!st) return fmi2Error;
+    if (!st) { host_log(s, fmi2Error, "fmi2GetFMUstate: NULL argument"); return fmi2Error; }
     fmi2FMUstate fresh = NULL;
     if (*st && is_state(*st)) { /* FMI: overwrite the given state */
         forget_state(*st);
@@ -493,7 +512,7 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n
     fmi2FMUstate* st)
 {
     SHIM(c)
-    if (!b || !st) return fmi2Error;
+    if (!b || !st) { host_log(s, fmi2Error, "fmi2DeSerializeFMUstate: NULL argument"); return fmi2Error; }
     g_deser_active = 1;
     g_deser_refused = 0;
     fmi2Status r = merge(s, p_fmi2DeSerializeFMUstate(s->inner, b, n, st));

@@ -178,6 +178,14 @@ fmi3Instance fmi3InstantiateCoSimulation(fmi3String instanceName, fmi3String tok
         free(s);
         return NULL;
     }
+    {
+        char dir[4096], msg[8400];
+        if (!shim_resource_dir(resourcePath, 0, dir, sizeof dir, msg, sizeof msg)) {
+            host_log(s, fmi3Error, msg);
+            free(s);
+            return NULL;
+        }
+    }
     if (!load_inner()) {
         host_log(s, fmi3Error, g_error);
         free(s);
@@ -478,7 +486,7 @@ static void forget_state(Shim* s, const void* st)
 fmi3Status fmi3GetFMUState(fmi3Instance c, fmi3FMUState* st)
 {
     SHIM(c)
-    if (!st) return fmi3Error;
+    if (!st) { host_log(s, fmi3Error, "fmi3GetFMUState: NULL argument"); return fmi3Error; }
     fmi3FMUState fresh = NULL;
     if (*st && find_state(s, *st) >= 0) { /* FMI: overwrite the given state */
         forget_state(s, *st);
@@ -542,7 +550,7 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance c, const fmi3Byte b[], size_t n,
     fmi3FMUState* st)
 {
     SHIM(c)
-    if (!b || !st) return fmi3Error;
+    if (!b || !st) { host_log(s, fmi3Error, "fmi3DeserializeFMUState: NULL argument"); return fmi3Error; }
     g_deser_active = 1;
     g_deser_refused = 0;
     fmi3Status r = merge(s, p_fmi3DeserializeFMUState(s->inner, b, n, st));

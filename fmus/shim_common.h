@@ -17,6 +17,63 @@
 #include <stdlib.h>
 #include <string.h>
 #include <wchar.h>
+#include <unistd.h>
+
+static int shim_hex(char c)
+{
+    if (c >= '0' && c <= '9') return c - '0';
+    if (c >= 'a' && c <= 'f') return c - 'a' + 10;
+    if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+    return -1;
+}
+
+/* The FMU's resources folder from a file URI (``uri``: FMI 2.0's fmuResourceLocation,
+ * percent-escapes decoded; file:/, file:///, file://localhost/) or a native path (FMI 3.0's
+ * resourcePath), into ``out``. Returns 0 with a message in ``msg`` where the folder is not
+ * this FMU's resources, or has a path pythonfmu's wrapper cannot open: the wrapper reads
+ * "%20" as a space, and crashes (FMI 2.0) or hangs (FMI 3.0) on a folder it cannot find. */
+static int shim_resource_dir(const char* loc, int uri, char* out, size_t cap, char* msg,
+    size_t mcap)
+{
+    const char* p = loc;
+    if (uri) {
+        if (strncmp(p, "file://localhost/", 17) == 0) p += 16;
+        else if (strncmp(p, "file:///", 8) == 0) p += 7;
+        else if (strncmp(p, "file:/", 6) == 0 && p[6] != '/') p += 5;
+        else {
+            snprintf(msg, mcap, "fmuResourceLocation '%s' is not a local file: URI", loc);
+            return 0;
+        }
+    }
+    size_t n = 0;
+    for (; *p; ++p) {
+        char c = *p;
+        if (uri && c == '%' && shim_hex(p[1]) >= 0 && shim_hex(p[2]) >= 0) {
+            c = (char)(shim_hex(p[1]) * 16 + shim_hex(p[2]));
+            p += 2;
+        }
+        if (n + 1 >= cap) {
+            snprintf(msg, mcap, "the resource location '%s' is too long", loc);
+            return 0;
+        }
+        out[n++] = c;
+    }
+    while (n > 1 && out[n - 1] == '/') --n;
+    out[n] = 0;
+    if (strstr(out, "%20")) {
+        snprintf(msg, mcap, "the FMU's folder '%s' has '%%20' in its path, which pythonfmu's "
+            "wrapper reads as a space: extract the FMU to another folder", out);
+        return 0;
+    }
+    char probe[4200];
+    snprintf(probe, sizeof probe, "%s/slavemodule.txt", out);
+    if (access(probe, R_OK) != 0) {
+        snprintf(msg, mcap, "no resources of this FMU in '%s' (no slavemodule.txt there; "
+            "the resource location '%s')", out, loc);
+        return 0;
+    }
+    return 1;
+}
 
 #ifndef BONE_COSIM_LIBPYTHON_DEFAULT
 #define BONE_COSIM_LIBPYTHON_DEFAULT "libpython3.so"

@@ -32,6 +32,7 @@ stderr naming the FMU call and the FMU's message (exit status 1; 2 for bad argum
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from ctypes import byref
 
@@ -101,6 +102,11 @@ class Unit:
         self.name = name
         self.messages = MESSAGES.setdefault(name, [])
         md = read_model_description(path)
+        if not str(md.fmiVersion).startswith("2."):
+            raise MasterError(
+                f"{name}: {path} is an FMI {md.fmiVersion} FMU; this master drives FMI 2.0 "
+                "FMUs (build them with bone-cosim build-fmus, without --fmi-version 3)"
+            )
         self.vr = {v.name: v.valueReference for v in md.modelVariables}
         self.n = sum(1 for k in self.vr if k.startswith("rho["))
         self.fmu = FMU2Slave(
@@ -311,6 +317,9 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
         p.error("--tol must be in (0, 1), --max-iterations >= 1, --omega in (0, 2)")
     if not a.out.endswith(".npz"):
         p.error(f"OUT={a.out!r} must end in .npz")
+    folder = os.path.dirname(os.path.abspath(a.out))
+    if not os.path.isdir(folder):  # checked now: the run's result is written at its end
+        p.error(f"OUT={a.out!r}: the folder {folder!r} does not exist")
     return a
 
 
@@ -325,7 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - a missing or broken file: one line
         print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
-    np.savez(args.out, **result)
+    try:
+        np.savez(args.out, **result)
+    except OSError as exc:
+        print(f"error: cannot write {args.out}: {exc.strerror}", file=sys.stderr)
+        return 1
     print(f"wrote {args.out}")
     return 0
 

@@ -404,3 +404,38 @@ def test_a_bad_result_dir_is_an_fmi3_error_and_nothing_is_stored(open3, tmp_path
     m.slave.exitInitializationMode()
     with pytest.raises(FMICallException):  # fixed: not after initialization
         m.slave.setString([vr], [str(tmp_path)])
+
+
+def test_a_resource_folder_the_wrapper_cannot_open_is_refused_not_a_hang(built3, tmp_path):
+    """pythonfmu3's wrapper reads %20 in a native path as a space and, not finding its
+    class there, hung the host inside fmi3InstantiateCoSimulation; the shim checks the
+    folder first and refuses with a message (in a child process: a regression would hang)."""
+    import shutil
+    import subprocess
+    import sys
+
+    paths, unzipped = built3
+    odd = tmp_path / "a%20b" / "M"
+    shutil.copytree(unzipped["Mechanics"], odd)
+    code = (
+        "import sys\n"
+        "from fmpy import read_model_description\n"
+        "from fmpy.fmi3 import FMU3Slave\n"
+        "md = read_model_description(sys.argv[1])\n"
+        "s = FMU3Slave(guid=md.guid, unzipDirectory=sys.argv[2], modelIdentifier='Mechanics',"
+        " instanceName='m')\n"
+        "try:\n"
+        "    s.instantiate()\n"
+        "    print('OK')\n"
+        "except Exception:\n"
+        "    print('REFUSED')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(paths["Mechanics"]), str(odd)],
+        capture_output=True, text=True, timeout=120, check=False,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "REFUSED", out.stdout + out.stderr[-2000:]
+    assert "has '%20' in its path, which pythonfmu's wrapper reads as a space" in (
+        out.stdout + out.stderr
+    )

@@ -592,3 +592,79 @@ def test_bytes_that_are_no_state_are_refused_without_numpys_pickle_advice(open_f
     out = capsys.readouterr().out
     assert "the 70 bytes are not an FMU state (not an archive of the FMU's state arrays)" in out
     assert "allow_pickle" not in out
+
+
+_INSTANTIATE = r'''
+import sys, pathlib
+from ctypes import byref
+from fmpy import read_model_description
+from fmpy.fmi2 import FMU2Slave, fmi2CoSimulation
+from fmpy.fmi2 import defaultCallbacks
+fmu, unzipped = sys.argv[1], sys.argv[2]
+md = read_model_description(fmu)
+s = FMU2Slave(guid=md.guid, unzipDirectory=unzipped, modelIdentifier="Mechanics", instanceName="m")
+res = pathlib.Path(unzipped, "resources")
+for name, uri in (
+    ("m", "file:" + str(res)),                      # one slash
+    ("m", "file://localhost" + str(res)),
+    ("m", res.as_uri()),                            # the usual file:///
+    ("m", "file:///nonexistent/resources"),
+    ("m", "http://example.org/resources"),
+    (None, res.as_uri()),
+):
+    c = s.fmi2Instantiate(None if name is None else name.encode(), fmi2CoSimulation,
+                          md.guid.encode(), uri.encode(), byref(defaultCallbacks), 0, 0)
+    print("OK" if c else "NULL", flush=True)
+    if c:
+        s.fmi2FreeInstance(c)
+'''
+
+
+def test_resource_locations_the_wrapper_cannot_open_are_refused_not_a_crash(built, tmp_path):
+    """pythonfmu's wrapper only strips file:// and reads %20 as a space: a folder it cannot
+    find was a segmentation fault of the host (FMI 2.0) or a hang (FMI 3.0), a NULL instance
+    name an abort. The shim decodes the URI (file:/, file:///, file://localhost/), checks the
+    folder and refuses what the wrapper cannot open, with a message."""
+    import shutil
+    import subprocess
+    import sys
+
+    odd = tmp_path / "a%20b" / "M"
+    shutil.copytree(built.unzipped["Mechanics"], odd)
+    script = tmp_path / "inst.py"
+    script.write_text(_INSTANTIATE)
+    for where, expect in (
+        (built.unzipped["Mechanics"], ["OK", "OK", "OK", "NULL", "NULL", "NULL"]),
+        (odd, ["NULL"] * 6),
+    ):
+        out = subprocess.run(
+            [sys.executable, str(script), str(built.mechanics), str(where)],
+            capture_output=True, text=True, timeout=300, check=False,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stderr[-2000:]
+        got = [ln for ln in out.stdout.splitlines() if ln in ("OK", "NULL")]
+        assert got == expect, out.stdout + out.stderr[-2000:]
+        if where == odd:
+            assert "has '%20' in its path, which pythonfmu's wrapper reads" in out.stdout
+        else:
+            assert "no resources of this FMU in '/nonexistent/resources'" in out.stdout
+            assert "is not a local file: URI" in out.stdout
+            assert "instanceName is NULL" in out.stdout
+
+
+def test_a_null_string_value_is_refused_naming_the_parameter(open_fmu, capsys, tmp_path):
+    """Before: stored as 'None', and the result files went to ./None."""
+    import ctypes
+
+    from fmpy.fmi2 import fmi2String, fmi2ValueReference
+
+    b = open_fmu("Biology", "nullstr")
+    b.slave.setupExperiment(startTime=0.0)
+    fn = b.slave.dll.fmi2SetString
+    fn.restype = ctypes.c_int
+    fn.argtypes = [ctypes.c_void_p, ctypes.POINTER(fmi2ValueReference), ctypes.c_size_t,
+                   ctypes.POINTER(fmi2String)]  # fmt: skip
+    vr = (fmi2ValueReference * 1)(b.vr["result_dir"])
+    assert fn(b.slave.component, vr, 1, (fmi2String * 1)(None)) == 3
+    assert "result_dir: the value is a NULL string" in capsys.readouterr().out
+    assert b.slave.getString([b.vr["result_dir"]]) == [b""]  # nothing stored

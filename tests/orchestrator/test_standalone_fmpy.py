@@ -94,6 +94,8 @@ def test_script_refuses_bad_arguments_in_one_line(tmp_path):
         (("M.fmu", "B.fmu", "1.0", "-0.1", "o.npz"), "must be positive"),
         (("M.fmu", "B.fmu", "1.0", "1e-9", "o.npz"), "more than 1e6"),
         (("M.fmu", "B.fmu", "1.0", "0.1", "o.txt"), "must end in .npz"),
+        # checked before the run (its result was lost at the end, with a traceback)
+        (("M.fmu", "B.fmu", "1.0", "0.1", str(tmp_path / "nodir" / "o.npz")), "does not exist"),
     ):
         r = _script(*args, timeout=60)
         assert r.returncode == 2, r.stderr
