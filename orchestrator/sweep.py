@@ -231,6 +231,11 @@ def _number(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
+#: The largest number of cases a sweep file may give (its cases are built and checked in
+#: memory before the first runs, about 5 ms each).
+MAX_CASES = 100_000
+
+
 def _read_sample(data: Any, where: str) -> Sample:
     if not isinstance(data, Mapping):
         raise SweepError(f"{where}: expected a table with n, seed and [sample.ranges]")
@@ -338,7 +343,20 @@ def sweep_from_mapping(data: Mapping[str, Any], *, where: str = "sweep", base: P
     twice = sorted(set(fixed) & set(keys)) or sorted(k for k in set(keys) if keys.count(k) > 1)
     if twice:
         raise SweepError(f"{where}: {twice[0]!r} is both fixed and varied (or varied twice)")
+    for f in fixed:  # a fixed key inside a varied table, or the reverse: one would be lost
+        for k in keys:
+            if f.startswith(k + ".") or k.startswith(f + "."):
+                raise SweepError(
+                    f"{where}: [set] {f!r} and the varied {k!r} overlap (a table value "
+                    "replaces the whole table): fix or vary the table's fields one by one"
+                )
 
+    n_combos = math.prod(len(v) for v in vary.values())
+    if n_combos * (sample.n if sample else 1) > MAX_CASES:
+        raise SweepError(
+            f"{where}: {n_combos * (sample.n if sample else 1):,} cases is more than the limit "
+            f"of {MAX_CASES:,}; split the sweep into several files"
+        )
     points = sample.points() if sample else [{}]
     combos = [dict(zip(vary, c, strict=True)) for c in itertools.product(*vary.values())]
     n = len(combos) * len(points)

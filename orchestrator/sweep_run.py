@@ -238,6 +238,24 @@ def _run_or_resume(out: Path, scenario: str, overrides: list[str], fail_after) -
 
 
 # --------------------------------------------------------------------------- the client
+def _scenario_digest(sweep: Sweep) -> str:
+    """SHA-256 of the sweep's scenario file (a shipped one: of its text in this version)."""
+    import hashlib
+    from importlib import resources
+
+    from .scenario import shipped_scenarios
+
+    name = str(sweep.scenario)
+    if not name.endswith(".toml") and name in shipped_scenarios():
+        data = (resources.files("orchestrator") / "scenarios" / f"{name}.toml").read_bytes()
+    else:
+        try:
+            data = Path(name).read_bytes()
+        except OSError:
+            return "missing"
+    return hashlib.sha256(data).hexdigest()
+
+
 def _check_dir(out: Path, sweep: Sweep, resume: bool) -> None:
     """Refuse a folder that cannot take this sweep (nothing is written here)."""
     from .results import OutputDirError, check_output_dir
@@ -258,6 +276,12 @@ def _check_dir(out: Path, sweep: Sweep, resume: bool) -> None:
             raise SweepError(
                 f"--resume: the sweep in {out} ran scenario {old.get('scenario')!r}, this sweep "
                 f"file names {new['scenario']!r}; resume it with its own sweep file"
+            )
+        if "scenario_sha256" in old and old["scenario_sha256"] != _scenario_digest(sweep):
+            raise SweepError(
+                f"--resume: the scenario {new['scenario']!r} changed since the sweep in {out} "
+                "started (its cases would mix two models); put it back, or start a new sweep "
+                "with another --out"
             )
         old_cases = {c.get("id"): c for c in old.get("cases", [])}
         for c in new["cases"]:
@@ -288,7 +312,9 @@ def _start_dir(out: Path, sweep: Sweep) -> None:
     except OutputDirError as exc:
         raise SweepError(str(exc)) from None
     if not (out / "sweep.json").is_file():
-        atomic_write_json(out / "sweep.json", sweep.to_json())
+        atomic_write_json(
+            out / "sweep.json", {**sweep.to_json(), "scenario_sha256": _scenario_digest(sweep)}
+        )
     (out / "cases").mkdir(exist_ok=True)
 
 

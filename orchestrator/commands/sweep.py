@@ -83,7 +83,23 @@ class _Bar:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Load and validate the sweep, run it, print where the table is."""
+    """Load and validate the sweep, run it, print where the table is (SIGTERM as Ctrl-C)."""
+    import signal
+    import threading
+
+    from orchestrator.commands.run import _as_interrupt
+
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGTERM, _as_interrupt)
+    try:
+        return _run_sweep(args)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _run_sweep(args: argparse.Namespace) -> int:
     from orchestrator.cli import CLIError
     from orchestrator.study import StudyError
     from orchestrator.sweep import SweepError, load_sweep
@@ -109,6 +125,12 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError(str(exc)) from exc
     except KeyboardInterrupt:
         bar.close()
+        if not (out / "sweep.json").is_file():
+            print(
+                "bone-cosim sweep: interrupted before the sweep started; nothing was written",
+                file=sys.stderr,
+            )
+            return 130
         print(
             "bone-cosim sweep: interrupted; finished cases and every case's finished steps are "
             f"kept, continue with: bone-cosim sweep {args.sweep_file} --out {out} --resume",

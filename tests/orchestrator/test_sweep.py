@@ -115,8 +115,16 @@ def test_latin_hypercube_is_seeded_stratified_and_log_scaled():
             "log-scale range needs lo > 0",
         ),
         ({"sweep": 1}, "unknown key 'sweep'"),
+        # a fixed field of a varied table was dropped from every case
+        (
+            {"set": {"geometry.femur.stem_length": 120.0},
+             "vary": {"geometry.femur": [{"neck_shaft_angle": 128.0}]}},
+            r"'geometry\.femur\.stem_length' and the varied 'geometry\.femur' overlap",
+        ),
+        # 1e12 cases: a traceback (7 TiB) before, or an hour of checking
+        ({"sample": {"n": 10**12, "seed": 1, "ranges": {"biology.c": [1, 2]}}}, "more than the limit"),
     ],
-)
+)  # fmt: skip
 def test_bad_sweep_files_are_one_line_naming_the_case_and_key(data, match):
     with pytest.raises(SweepError, match=match) as info:
         sweep_from_mapping({"scenario": "example2", **data})
@@ -391,3 +399,18 @@ def test_table_is_csv_and_parquet_with_every_column(tmp_path):
     back = pq.read_table(paths[-1]).to_pylist()
     assert back[0]["hf.zone1.rho"] == 500.0 and back[1]["status"] == "failed"
     assert back[1]["hf.zone1.rho"] is None
+
+
+def test_a_resume_with_a_changed_scenario_file_is_refused(tmp_path):
+    """Before: the cases not yet run took the edited file, and the table mixed two models."""
+    from orchestrator.sweep_run import _check_dir, _start_dir
+
+    (tmp_path / "my.toml").write_text('name = "mine"\nvariants = ["hf"]\n')
+    f = tmp_path / "s.toml"
+    f.write_text(_toml({"scenario": "my.toml", "vary": {"biology.c": [9e5, 1e6]}}))
+    sweep, out = load_sweep(f), tmp_path / "out"
+    _start_dir(out, sweep)
+    _check_dir(out, sweep, resume=True)  # unchanged: fine
+    (tmp_path / "my.toml").write_text('name = "mine"\nvariants = ["fp"]\n')
+    with pytest.raises(SweepError, match="the scenario .* changed since the sweep"):
+        _check_dir(out, load_sweep(f), resume=True)
