@@ -122,7 +122,10 @@ def test_latin_hypercube_is_seeded_stratified_and_log_scaled():
             r"'geometry\.femur\.stem_length' and the varied 'geometry\.femur' overlap",
         ),
         # 1e12 cases: a traceback (7 TiB) before, or an hour of checking
-        ({"sample": {"n": 10**12, "seed": 1, "ranges": {"biology.c": [1, 2]}}}, "more than the limit"),
+        (
+            {"sample": {"n": 10**12, "seed": 1, "ranges": {"biology.c": [1, 2]}}},
+            "more than the limit",
+        ),
     ],
 )  # fmt: skip
 def test_bad_sweep_files_are_one_line_naming_the_case_and_key(data, match):
