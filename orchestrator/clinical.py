@@ -171,8 +171,9 @@ def write_clinical(out_dir: str | Path, scenario: Any) -> dict:
     """Write ``gruen.csv`` and return the summary's ``gruen`` and ``landmarks`` entries.
 
     Needs a growth study; Gruen zones need both femurs, landmarks any. The Gruen rows are
-    at the start and at every output time of the ParaView series; without the series
-    (``output.vtu = false``) at the start and the end, from the final checkpoints. Returns
+    at the start, at every output time of the ParaView series and at the end (from the
+    final checkpoints where the series has no file of it: ``output.vtu = false``, or
+    output times that end before ``t_end``). Returns
     ``{}`` (and writes nothing) when there is nothing to read out.
     """
     out = Path(out_dir)
@@ -188,10 +189,15 @@ def write_clinical(out_dir: str | Path, scenario: Any) -> dict:
             lms[v] = ro[v].landmark_means(ro[v].full(final[v][0]))
     if lms:
         result["landmarks"] = lms
+    t_end = float(scenario.time.t_end)
     for v in scenario.variants:
-        if not series[v] and final[v] is not None and final[v][1]:
-            # no ParaView series (output.vtu = false): the end, from the final checkpoint
-            series[v] = [(float(scenario.time.t_end), ro[v].full(final[v][0]))]
+        if final[v] is None or not final[v][1]:
+            continue
+        # the end of the run, from the final checkpoint, where the ParaView series has no
+        # file of it (output.vtu = false, or the output times end before t_end): the
+        # read-out's last row is the end, as the summary's zones and landmarks
+        if not series[v] or series[v][-1][0] < t_end - 1e-9 * max(1.0, abs(t_end)):
+            series[v] = [*series[v], (t_end, ro[v].full(final[v][0]))]
     if not {"hf", "fp"} <= set(scenario.variants) or not series["fp"]:
         return result
     adapted = getattr(scenario, "fp_initial", "uniform") == "hf_adapted"

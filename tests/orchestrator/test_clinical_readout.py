@@ -216,3 +216,25 @@ def test_readout_prepared_ahead_is_kept_and_equals_a_fresh_one():
     assert np.array_equal(got.nodes, fresh.nodes)
     assert got.gruen_means(rho) == fresh.gruen_means(rho)
     assert got.landmark_means(rho) == fresh.landmark_means(rho)
+
+
+def test_the_readout_ends_at_the_end_of_the_run_with_or_without_the_series(tmp_path):
+    """Output times that end before t_end: the read-out's last row is the end (from the
+    final checkpoint), as without the ParaView series; before, the summary's Gruen changes
+    were those of the last output time with the series and of the end without it."""
+    runs = {}
+    for vtu in ("true", "false"):
+        out = tmp_path / vtu
+        sc = load_scenario(
+            "example2",
+            [*ADAPTED[:3], 'fp_initial="hf_adapted"', "time.output_times=[0.1]",
+             f"output.vtu={vtu}"],
+        )  # fmt: skip
+        runs[vtu] = run_study(sc, out, in_process=True, jobs=1)["gruen"]
+        ts = sorted({r["t"] for r in read_csv(out / "gruen.csv")})
+        assert ts[-1] == pytest.approx(0.3)
+    assert runs["true"]["t"] == runs["false"]["t"] == pytest.approx(0.3)
+    for z, row in runs["true"]["zones"].items():
+        assert row["change_percent"] == pytest.approx(
+            runs["false"]["zones"][z]["change_percent"], abs=1e-7
+        )
