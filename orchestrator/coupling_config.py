@@ -87,6 +87,12 @@ class TimeConfig:
             m = (to - self.t_start) / self.dt
             if to < self.t_start - 1e-12 or to > self.t_end + 1e-9 * self.dt:
                 raise CouplingConfigError(f"time output_times value {to!r} is outside the run")
+            if abs(m) < 1e-6:
+                raise CouplingConfigError(
+                    f"time output_times value {to!r} is the start time: the output times "
+                    "are the times after it at which fields are written (the start state "
+                    "is the first row of zones.csv and gruen.csv)"
+                )
             if abs(m - round(m)) > 1e-6:
                 raise CouplingConfigError(
                     f"time output_times value {to!r} is not on the dt={self.dt!r} grid"

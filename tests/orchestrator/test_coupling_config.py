@@ -37,3 +37,9 @@ def test_a_value_of_the_wrong_type_is_refused_naming_the_field(make, error, matc
 def test_the_measures_may_still_be_given_as_tables():
     c = CouplingConfig(measures=[{"field": "rho", "kind": "relative", "tol": 1e-6}])
     assert c.measures[0].field == "rho"
+
+
+def test_an_output_time_at_the_start_is_refused():
+    """Before: accepted and kept in scenario.toml, but no file was written for it."""
+    with pytest.raises(CouplingConfigError, match="output_times value 0.0 is the start time"):
+        TimeConfig(t_end=1.0, dt=0.1, output_times=(0.0, 0.5))
