@@ -38,6 +38,9 @@ def main(argv: list[str]) -> int:
     import meshio
     from matplotlib.collections import PolyCollection
 
+    if not argv or argv[0] in ("-h", "--help") or len(argv) < 2:
+        print(__doc__.strip())
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
     vmax = 2000.0
     if argv[0] == "--vmax":
         vmax, argv = float(argv[1]), argv[2:]

@@ -414,6 +414,9 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     if not (a.ex1 or a.ex2):
         ap.error("give --ex1 and/or --ex2 run directories")
+    for d in [a.ex1, *(a.ex2 or [])]:
+        if d is not None and not (d / "summary.json").is_file():
+            ap.error(f"{d}: not the output directory of a finished run (no summary.json)")
     ex1 = Activities(a.ex1) if a.ex1 else None
     ex2 = Growth(a.ex2) if a.ex2 else None
     md = table(ex1, ex2)

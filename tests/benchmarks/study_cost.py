@@ -99,7 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     a = ap.parse_args(argv)
     all_rows = []
     for out in a.runs:
+        if not (out / "coupling.csv").is_file() or not (out / "scenario.toml").is_file():
+            ap.error(f"{out}: not the output directory of a run (no coupling.csv, scenario.toml)")
         rows = run_cost(out)
+        if not rows:
+            print(f"{out}: no coupled growth units (an activities study has no coupling cost)")
         all_rows += rows
         for c in rows:
             parts = [
