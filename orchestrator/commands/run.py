@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import threading
 from pathlib import Path
 
 from orchestrator.commands import add_scenario_arguments
@@ -175,24 +173,11 @@ def run(args: argparse.Namespace) -> int:
         return _run(args)
 
 
-def _as_interrupt(signum, frame) -> None:
-    """SIGTERM (a batch system's stop, ``kill``) handled as Ctrl-C: at the end of the step."""
-    handler = signal.getsignal(signal.SIGINT)
-    if callable(handler):
-        handler(signal.SIGINT, frame)
-    else:
-        raise KeyboardInterrupt
-
-
 def _run(args: argparse.Namespace) -> int:
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _as_interrupt)
-    try:
+    from orchestrator.interrupts import sigterm_as_interrupt
+
+    with sigterm_as_interrupt():  # a batch system's stop, as Ctrl-C
         return _run_study(args)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def _run_study(args: argparse.Namespace) -> int:

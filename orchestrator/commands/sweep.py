@@ -84,19 +84,10 @@ class _Bar:
 
 def run(args: argparse.Namespace) -> int:
     """Load and validate the sweep, run it, print where the table is (SIGTERM as Ctrl-C)."""
-    import signal
-    import threading
+    from orchestrator.interrupts import sigterm_as_interrupt
 
-    from orchestrator.commands.run import _as_interrupt
-
-    previous = None
-    if threading.current_thread() is threading.main_thread():
-        previous = signal.signal(signal.SIGTERM, _as_interrupt)
-    try:
+    with sigterm_as_interrupt():
         return _run_sweep(args)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
 
 
 def _run_sweep(args: argparse.Namespace) -> int:
