@@ -419,6 +419,13 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{d}: not the output directory of a finished run (no summary.json)")
     ex1 = Activities(a.ex1) if a.ex1 else None
     ex2 = Growth(a.ex2) if a.ex2 else None
+    t_end = float((ex2.scenario.get("time", {}) if ex2 else {}).get("t_end", 7.0))
+    if ex2 is not None and t_end < 7.0 - 1e-9:
+        print(
+            f"results_table.py: warning: the rows name the paper's times (up to t = 7); these "
+            f"runs end at t = {t_end:g}, so the later rows hold their last step",
+            file=sys.stderr,
+        )
     md = table(ex1, ex2)
     doc = a.check or a.write
     if doc is not None:
