@@ -13,8 +13,14 @@ gmsh = pytest.importorskip("gmsh")
 
 
 def _gmsh_file(path, version, order=1, clockwise=False):
-    """Two unit squares (bone | stem), zone1 overlapping stem, fixed left, load right."""
-    gmsh.initialize()
+    """Two unit squares (bone | stem), zone1 overlapping stem, fixed left, load right.
+
+    gmsh initialized as the project does (its library resets SIGPIPE to terminate the
+    first time: a later test writing to a closed pipe would kill the test process).
+    """
+    from mechanics.femur import _initialize_gmsh
+
+    _initialize_gmsh(gmsh)
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.model.add("two")
