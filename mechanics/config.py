@@ -8,6 +8,7 @@ Units: mm, N, MPa; densities in kg/m^3 (only the ratio rho / rho_ref enters).
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import importlib.util
 import math
@@ -53,16 +54,12 @@ def _type_problem(value: typing.Any, hint: typing.Any) -> str | None:
     if hint is str:
         return None if isinstance(value, str) else "must be a string"
     if origin in (dict, typing.Mapping) or hint is dict:
-        import collections.abc
-
         return None if isinstance(value, collections.abc.Mapping) else "must be a table (dict)"
     if origin is tuple:
         if not isinstance(value, tuple | list):
             return "must be a list"
         item = args[0] if len(args) == 2 and args[1] is Ellipsis else None
         for i, v in enumerate(value):
-            import collections.abc
-
             if isinstance(v, collections.abc.Mapping) and dataclasses.is_dataclass(item):
                 continue  # a table the class turns into its item type (or refuses)
             prob = None if item is None else _type_problem(v, item)

@@ -57,6 +57,7 @@ from .participants import (
     StepDiscarded,
     StepFailedError,
     check_bone_constants,
+    checked_density,
 )
 
 __all__ = [
@@ -168,17 +169,7 @@ def _checked_start(mechanics, biology, rho0, psi0, zone_weights):
         check_bone_constants(mechanics.solver, biology.params)
     psi_now = np.asarray(m_out["psi"], dtype=float)
     n = psi_now.size
-    try:
-        rho0 = np.array(rho0, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise CouplingConfigError(f"rho0 is not an array of numbers ({exc})") from None
-    if rho0.shape != (n,):
-        raise CouplingConfigError(f"rho0 has shape {rho0.shape}, expected ({n},) (the nodes)")
-    bad = np.flatnonzero(~(np.isfinite(rho0) & (rho0 > 0)))
-    if bad.size:
-        raise CouplingConfigError(
-            f"rho0[{bad[0]}] = {float(rho0[bad[0]])!r} must be finite and positive"
-        )
+    rho0 = checked_density(rho0, n, "", CouplingConfigError)
     rho_bio = np.asarray(b_out["rho"], dtype=float)
     if rho_bio.shape != (n,) or not np.allclose(rho_bio, rho0, rtol=1e-12, atol=0.0):
         at = ""

@@ -157,20 +157,25 @@ def check_bone_constants(solver: Any, params: Any) -> None:
                 )
 
 
-def _density(rho0: Any, n: int | None, who: str) -> np.ndarray:
-    """A participant's initial density as a finite, positive (n,) array (n None: any length)."""
+def checked_density(
+    rho0: Any, n: int | None, who: str, error: type[ValueError] = ParticipantConfigError
+) -> np.ndarray:
+    """An initial density as a finite, positive (n,) array (n None: any length).
+
+    ``error(message)`` otherwise, the message starting with ``who`` (if any) and naming
+    ``rho0`` and the first bad node.
+    """
+    head = f"{who}: " if who else ""
     try:
         rho = np.array(rho0, dtype=float)
     except (TypeError, ValueError) as exc:
-        raise ParticipantConfigError(f"{who}: rho0 is not an array of numbers ({exc})") from None
+        raise error(f"{head}rho0 is not an array of numbers ({exc})") from None
     if rho.ndim != 1 or (n is not None and rho.shape != (n,)):
-        want = f"({n},)" if n is not None else "one value per node (N,)"
-        raise ParticipantConfigError(f"{who}: rho0 has shape {rho.shape}, expected {want}")
+        want = f"({n},) (the nodes)" if n is not None else "one value per node (N,)"
+        raise error(f"{head}rho0 has shape {rho.shape}, expected {want}")
     bad = np.flatnonzero(~(np.isfinite(rho) & (rho > 0)))
     if bad.size:
-        raise ParticipantConfigError(
-            f"{who}: rho0[{bad[0]}] = {float(rho[bad[0]])!r} must be finite and positive"
-        )
+        raise error(f"{head}rho0[{bad[0]}] = {float(rho[bad[0]])!r} must be finite and positive")
     return rho
 
 
@@ -242,7 +247,7 @@ class MechanicsParticipant:
         self.solver = solver
         self.load = load
         self.n = int(solver.n_coupling)
-        self.rho = _density(rho0, self.n, name)
+        self.rho = checked_density(rho0, self.n, name)
         #: displacement, latest solution and factorization anchor: the solver's state API,
         #: as in Mechanics.fmu (with a load set: case 1's displacement)
         self.state = SolverState(solver, warm_start)
@@ -395,7 +400,7 @@ class BiologyParticipant:
         self.name = name
         self.params = params
         self._step = step
-        self.rho_k = _density(rho0, None, name)  # state at the start of the step
+        self.rho_k = checked_density(rho0, None, name)  # state at the start of the step
         self.rho = self.rho_k.copy()  # output
         self.n = self.rho.size
         self.psi = np.zeros(self.n)

@@ -313,6 +313,12 @@ def shipped_scenarios() -> list[str]:
 
 
 def _read_source(source: str | Path | None) -> tuple[dict[str, Any], str]:
+    text, origin = scenario_text(source)
+    return toml_loads(text, f"scenario {origin}"), origin
+
+
+def scenario_text(source: str | Path | None) -> tuple[str, str]:
+    """``(text, origin)`` of a scenario: a shipped one's (by name; None: example2) or a file's."""
     if source is None:
         source = "example2"
     text_source = str(source)
@@ -327,7 +333,22 @@ def _read_source(source: str | Path | None) -> tuple[dict[str, Any], str]:
             f"scenario {text_source!r}: no such file, and not a shipped scenario "
             f"(shipped: {', '.join(shipped_scenarios())})"
         )
-    return toml_loads(text, f"scenario {origin}"), origin
+    return text, origin
+
+
+def sha256_hex(data: str | bytes) -> str:
+    """SHA-256 of text (UTF-8) or bytes, as hex: the fingerprints a resume compares."""
+    import hashlib
+
+    return hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()
+
+
+def file_sha256(path: str | Path) -> str:
+    """:func:`sha256_hex` of a file's bytes; ``"missing"`` when it cannot be read."""
+    try:
+        return sha256_hex(Path(path).read_bytes())
+    except OSError:
+        return "missing"
 
 
 def load_scenario(

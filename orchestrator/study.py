@@ -40,8 +40,9 @@ is ``t_k + j dt`` instead of ``(k + j) dt``).
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -302,38 +303,30 @@ def run_study(
         return _start(scenario, out, in_process, fmi_version, progress, fail_after, jobs, fail_unit)
 
 
-def _run_lock(out: Path):
+@contextlib.contextmanager
+def _run_lock(out: Path) -> Iterator[None]:
     """Hold ``out/.lock`` (an exclusive ``flock``) while a run or a resume writes ``out``.
 
     A second ``bone-cosim run --resume`` of a directory whose run is still going would
     write the same files beside it; it gets a StudyError naming the process instead.
     """
-    import contextlib
     import fcntl
-    import os
 
-    @contextlib.contextmanager
-    def held():
-        f = open(out / ".lock", "a+")  # noqa: SIM115 - held for the block, closed below
+    with open(out / ".lock", "a+") as f:  # closing it releases the lock
         try:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
-                f.seek(0)
-                who = f.read().strip() or "another process"
-                raise StudyError(
-                    f"{out} is in use by another bone-cosim run ({who}): wait until it "
-                    "ends, or stop it, before running or resuming it"
-                ) from None
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
             f.seek(0)
-            f.truncate()
-            f.write(f"pid {os.getpid()}\n")
-            f.flush()
-            yield
-        finally:
-            f.close()  # releases the lock
-
-    return held()
+            who = f.read().strip() or "another process"
+            raise StudyError(
+                f"{out} is in use by another bone-cosim run ({who}): wait until it ends, or "
+                "stop it, before running or resuming it"
+            ) from None
+        f.seek(0)
+        f.truncate()
+        f.write(f"pid {os.getpid()}\n")
+        f.flush()
+        yield
 
 
 def _start(scenario, out, in_process, fmi_version, progress, fail_after, jobs, fail_unit):
@@ -366,16 +359,11 @@ def _start(scenario, out, in_process, fmi_version, progress, fail_after, jobs, f
 
 def _input_fingerprint(scenario_text: str, scenario: Any) -> dict[str, str]:
     """SHA-256 of the stored scenario and of each input file it names (``missing``: none)."""
-    import hashlib
+    from .scenario import file_sha256, input_files, sha256_hex
 
-    from .scenario import input_files
-
-    prints = {"scenario.toml": hashlib.sha256(scenario_text.encode()).hexdigest()}
+    prints = {"scenario.toml": sha256_hex(scenario_text)}
     for key, path in input_files(scenario).items():
-        try:
-            prints[f"{key} ({path})"] = hashlib.sha256(Path(path).read_bytes()).hexdigest()
-        except OSError:
-            prints[f"{key} ({path})"] = "missing"
+        prints[f"{key} ({path})"] = file_sha256(path)
     return prints
 
 

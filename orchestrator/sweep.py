@@ -351,11 +351,11 @@ def sweep_from_mapping(data: Mapping[str, Any], *, where: str = "sweep", base: P
                     "replaces the whole table): fix or vary the table's fields one by one"
                 )
 
-    n_combos = math.prod(len(v) for v in vary.values())
-    if n_combos * (sample.n if sample else 1) > MAX_CASES:
+    n_cases = math.prod(len(v) for v in vary.values()) * (sample.n if sample else 1)
+    if n_cases > MAX_CASES:
         raise SweepError(
-            f"{where}: {n_combos * (sample.n if sample else 1):,} cases is more than the limit "
-            f"of {MAX_CASES:,}; split the sweep into several files"
+            f"{where}: {n_cases:,} cases is more than the limit of {MAX_CASES:,}; split the "
+            "sweep into several files"
         )
     points = sample.points() if sample else [{}]
     combos = [dict(zip(vary, c, strict=True)) for c in itertools.product(*vary.values())]

@@ -239,21 +239,13 @@ def _run_or_resume(out: Path, scenario: str, overrides: list[str], fail_after) -
 
 # --------------------------------------------------------------------------- the client
 def _scenario_digest(sweep: Sweep) -> str:
-    """SHA-256 of the sweep's scenario file (a shipped one: of its text in this version)."""
-    import hashlib
-    from importlib import resources
+    """SHA-256 of the sweep's scenario text (a shipped one: its text in this version)."""
+    from .scenario import ConfigError, scenario_text, sha256_hex
 
-    from .scenario import shipped_scenarios
-
-    name = str(sweep.scenario)
-    if not name.endswith(".toml") and name in shipped_scenarios():
-        data = (resources.files("orchestrator") / "scenarios" / f"{name}.toml").read_bytes()
-    else:
-        try:
-            data = Path(name).read_bytes()
-        except OSError:
-            return "missing"
-    return hashlib.sha256(data).hexdigest()
+    try:
+        return sha256_hex(scenario_text(sweep.scenario)[0])
+    except ConfigError:  # the file is gone
+        return "missing"
 
 
 def _check_dir(out: Path, sweep: Sweep, resume: bool) -> None:
